@@ -1,0 +1,40 @@
+# PBF layer-to-layer spatial control: the commands users run.
+#   make demo    the closed loop on the simulated plant (prism, 30 layers, control from 10)
+#   make test    setup when needed, then every test (unit, node, lint)
+#   make setup   ros2_ws/.venv + colcon build of src/ into ros2_ws/install
+#   make bench   the benchmarks (JSON lines with their in-command baselines)
+#   make lint    flake8 (ament configuration), pep257, package.xml checks
+SHELL := /bin/bash
+WS := ros2_ws
+VENV_STAMP := $(WS)/.venv/.pbf_stamp
+BUILD_STAMP := $(WS)/install/.pbf_stamp
+SRC_FILES := $(shell find src -type f -not -path '*/__pycache__/*' -not -name '*.pyc' \
+               -not -path '*/.pytest_cache/*' -not -path '*/.hypothesis/*')
+IN_WS := source $(WS)/env.sh &&
+PYTEST_ARGS ?=
+
+.PHONY: setup demo test bench lint clean
+
+setup: $(BUILD_STAMP)
+
+$(VENV_STAMP): $(WS)/requirements.txt $(WS)/requirements-ros.txt $(WS)/setup.sh \
+               $(WS)/fixup_wheel_cmake.py
+	bash $(WS)/setup.sh
+
+$(BUILD_STAMP): $(VENV_STAMP) $(SRC_FILES)
+	bash $(WS)/build.sh
+
+demo: setup
+	$(IN_WS) pbf demo
+
+test: setup
+	$(IN_WS) python -m pytest src/*/test tests $(PYTEST_ARGS)
+
+bench: setup
+	$(IN_WS) python bench/run.py
+
+lint: setup
+	$(IN_WS) python -m pytest src/*/test tests -m linter $(PYTEST_ARGS)
+
+clean:
+	rm -rf $(WS)/build $(WS)/install $(WS)/log

@@ -1,0 +1,11 @@
+#!/usr/bin/env bash
+# colcon build of src/ into ros2_ws/{build,install,log} (outside the source tree).
+set -euo pipefail
+ws=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
+# shellcheck disable=SC1091
+source "$ws/env.sh" --no-workspace
+cd "$ws"
+colcon --log-base "$ws/log" build --base-paths "$ws/../src" --build-base "$ws/build" \
+  --install-base "$ws/install" --symlink-install \
+  --event-handlers console_cohesion- console_stderr- status- summary+ "$@"
+touch "$ws/install/.pbf_stamp"
