@@ -124,7 +124,7 @@ def _count_true_rows(flat: np.ndarray) -> np.ndarray:
         return np.count_nonzero(flat, axis=1)
     w = flat.view(np.uint8).view(np.uint64).reshape(k, words // chunk, chunk)
     lanes = w.sum(axis=2, dtype=np.uint64)
-    return lanes.view(np.uint8).reshape(k, -1).sum(axis=1, dtype=np.int64)
+    return lanes.view(np.uint8).reshape(k, (words // chunk) * 8).sum(axis=1, dtype=np.int64)
 
 
 def peak_intensity(frames: np.ndarray, threshold: int = DEFAULT_THRESHOLD) -> np.ndarray:
