@@ -1,0 +1,790 @@
+"""Per-layer metrics of a run directory (``summary.json``) and the power-table files.
+
+A run directory (issue 7) holds ``params.yaml``, ``layers/layer_<l>.npz`` (voxel
+maps, :func:`pbf_core.voxelize.save_layer_npz`) and ``layers/power_<l>.npz``
+(the power table used *for* layer ``l``, :func:`save_power_npz`). A layer with
+no power file ran at the nominal power.
+
+Regions (per layer, from that layer's own map)
+----------------------------------------------
+part
+    voxels with ``counts > 0`` in the layer's map (a sample was registered).
+    This is what a ``VoxelMap`` message carries, so the summary can be checked
+    against the bag (:func:`check_summary_against_maps`).
+edge
+    part voxels with a 4-neighbour outside the part
+    (:func:`pbf_core.regions.edge_mask`).
+interior
+    part voxels at least :data:`INTERIOR_DEPTH` (3) 4-neighbour steps from the
+    edge (:func:`pbf_core.regions.interior_mask`).
+short
+    short-track region: part voxels whose hatch track is short, i.e. whose
+    chord (:func:`track_lengths`: the contiguous run of part voxels through the
+    voxel centre along the layer's hatch direction) is at most
+    :data:`SHORT_TRACK_FRACTION` (1/3) of the layer's longest chord. For the
+    prism (tracks along y, chord falling linearly from base to apex) this is the
+    last third of the part's x-extent, towards the apex: the paper's "rightmost
+    part section where the paths are relatively short". The hatch direction of
+    layer ``l`` is ``hatch_angle + l * layer_rotation`` [deg from +x], read from
+    ``params.yaml`` (part defaults: prism 90/0, half ellipsoid 0/67).
+
+Regions overlap (an apex edge voxel is in ``edge`` and ``short``); ``interior``
+and ``edge`` never do.
+
+Errors are ``e = y_s - y_d`` (positive = melt pool too large), the sign of the
+report's error maps; RMS values do not depend on the sign. Means ignore NaN
+(voxels with no sample); power NaN means the nominal power.
+"""
+
+from dataclasses import dataclass
+import json
+import math
+from pathlib import Path
+from typing import Any, Dict, Iterable, List, Optional, Sequence, Tuple, Union
+
+import numpy as np
+
+import yaml
+
+from . import regions
+from .grid import VoxelGrid
+from .voxelize import atomic_save_npz, atomic_write, list_layer_npz, load_layer_npz
+
+__all__ = [
+    'INTERIOR_DEPTH', 'SHORT_TRACK_FRACTION', 'REGIONS', 'WITHIN_FRACTION',
+    'SUMMARY_FILENAME', 'PowerFile', 'power_npz_path', 'save_power_npz', 'load_power_npz',
+    'list_power_npz', 'track_lengths', 'short_track_mask', 'region_masks', 'layer_metrics',
+    'hatch_angle_of_layer', 'read_params', 'summarize_run', 'write_summary',
+    'read_summary', 'check_summary_against_maps', 'RunData', 'load_run',
+]
+
+INTERIOR_DEPTH = regions.DEFAULT_DEPTH
+"""Interior depth in voxels (3, issue 7)."""
+
+SHORT_TRACK_FRACTION = 1.0 / 3.0
+"""A voxel is in the short-track region when its chord is at most this fraction of the longest."""
+
+WITHIN_FRACTION = 0.1
+"""Tolerance of the "within 10 % of the reference" metric."""
+
+REGIONS: Tuple[str, ...] = ('all', 'interior', 'edge', 'short')
+"""Region names of the metrics (``all`` = every part voxel)."""
+
+SUMMARY_FILENAME = 'summary.json'
+
+_SUMMARY_VERSION = 1
+
+# Part defaults of hatch angle and rotation [deg] (pbf_core.geometry presets).
+_PART_HATCH = {'prism': (90.0, 0.0), 'half_ellipsoid': (0.0, 67.0)}
+
+PathLike = Union[str, Path]
+
+
+# --------------------------------------------------------------------------- power files
+
+
+@dataclass
+class PowerFile:
+    """Content of a ``power_<l>.npz`` file.
+
+    Attributes
+    ----------
+    layer : int
+        Layer the table is for.
+    power : numpy.ndarray
+        float64 powers [W], row-major ``ny * nx``, NaN = nominal.
+    nominal_power, min_power, max_power : float
+        [W].
+    reference : float
+        y_d the controller used (NaN before it is known).
+    grid : VoxelGrid or None
+        The voxel grid (None when the file has ``nx = ny = 0``).
+    """
+
+    layer: int
+    power: np.ndarray
+    nominal_power: float
+    min_power: float
+    max_power: float
+    reference: float
+    grid: Optional[VoxelGrid]
+
+    def filled(self) -> np.ndarray:
+        """Return the powers with NaN replaced by the nominal power."""
+        return np.where(np.isfinite(self.power), self.power, self.nominal_power)
+
+
+def power_npz_path(directory: PathLike, layer: int) -> Path:
+    """Path of the power file of ``layer``: ``<directory>/power_<layer>.npz``."""
+    return Path(directory) / f'power_{int(layer)}.npz'
+
+
+def save_power_npz(path: PathLike, power: np.ndarray, layer: int,
+                   grid: Optional[VoxelGrid], nominal_power: float, min_power: float,
+                   max_power: float, reference: Optional[float] = None) -> Path:
+    """Save the power table used for ``layer`` atomically (temp, fsync, os.replace).
+
+    Parameters
+    ----------
+    path : str or Path
+        File to write (conventionally :func:`power_npz_path`).
+    power : array_like
+        Powers [W], row-major ``ny * nx`` (or ``(ny, nx)``), NaN = nominal.
+    layer : int
+        Layer the table is for.
+    grid : VoxelGrid or None
+        Its grid; None writes ``nx = ny = 0``.
+    nominal_power, min_power, max_power : float
+        [W].
+    reference : float, optional
+        y_d in use; None or NaN before it is known.
+
+    Returns
+    -------
+    Path
+        The written file.
+    """
+    power = np.asarray(power, dtype=np.float64).ravel()
+    if grid is not None and power.size != grid.num_voxels:
+        raise ValueError(f'power has {power.size} voxels, the grid has {grid.num_voxels}')
+    ref = math.nan if reference is None else float(reference)
+    arrays = {
+        'layer': np.int64(layer),
+        'power': power,
+        'nominal_power': np.float64(nominal_power),
+        'min_power': np.float64(min_power),
+        'max_power': np.float64(max_power),
+        'reference': np.float64(ref),
+        'origin_x': np.float64(grid.origin_x if grid else 0.0),
+        'origin_y': np.float64(grid.origin_y if grid else 0.0),
+        'voxel_size': np.float64(grid.voxel_size if grid else 0.0),
+        'nx': np.int64(grid.nx if grid else 0),
+        'ny': np.int64(grid.ny if grid else 0),
+    }
+    return atomic_save_npz(path, **arrays)
+
+
+def load_power_npz(path: PathLike) -> PowerFile:
+    """Load a file written by :func:`save_power_npz`."""
+    with np.load(path, allow_pickle=False) as z:
+        nx, ny = int(z['nx']), int(z['ny'])
+        grid = (VoxelGrid(float(z['origin_x']), float(z['origin_y']), float(z['voxel_size']),
+                          nx, ny) if nx > 0 and ny > 0 else None)
+        return PowerFile(layer=int(z['layer']),
+                         power=np.asarray(z['power'], dtype=np.float64).ravel(),
+                         nominal_power=float(z['nominal_power']),
+                         min_power=float(z['min_power']), max_power=float(z['max_power']),
+                         reference=float(z['reference']), grid=grid)
+
+
+def list_power_npz(directory: PathLike) -> List[Tuple[int, Path]]:
+    """List ``(layer, path)`` of the ``power_<l>.npz`` files in ``directory``, by layer."""
+    out = []
+    for p in Path(directory).glob('power_*.npz'):
+        stem = p.stem[len('power_'):]
+        if stem.isdigit():
+            out.append((int(stem), p))
+    return sorted(out)
+
+
+# --------------------------------------------------------------------------- regions
+
+
+def track_lengths(part: np.ndarray, angle_deg: float) -> np.ndarray:
+    """Chord of the part through each part voxel along the hatch direction [voxel lengths].
+
+    From the voxel centre the line in direction ``angle_deg`` (from +x) is
+    followed in steps of one voxel length both ways while the points stay in
+    part voxels; the chord is ``1 +`` the number of such steps, i.e. the length
+    of the track through the voxel in voxel units. For angles of 0 or 90
+    degrees this is exactly the number of voxels of the contiguous run of part
+    voxels in the voxel's row or column.
+
+    Parameters
+    ----------
+    part : numpy.ndarray
+        bool part mask ``(ny, nx)``.
+    angle_deg : float
+        Hatch (track) direction [deg from +x].
+
+    Returns
+    -------
+    numpy.ndarray
+        float64 ``(ny, nx)``, NaN outside the part.
+    """
+    part = regions.as_mask_2d(part)
+    ny, nx = part.shape
+    out = np.full(part.shape, np.nan)
+    iy, ix = np.nonzero(part)
+    if iy.size == 0:
+        return out
+    a = math.radians(float(angle_deg))
+    dx, dy = math.cos(a), math.sin(a)
+    if abs(dx) < 1e-12:
+        dx = 0.0
+    if abs(dy) < 1e-12:
+        dy = 0.0
+    cx, cy = ix + 0.5, iy + 0.5
+    total = np.ones(iy.size)
+    for sign in (1.0, -1.0):
+        alive = np.ones(iy.size, dtype=bool)
+        for k in range(1, nx + ny + 1):
+            px = np.floor(cx + sign * k * dx).astype(np.int64)
+            py = np.floor(cy + sign * k * dy).astype(np.int64)
+            inside = (px >= 0) & (px < nx) & (py >= 0) & (py < ny)
+            hit = np.zeros(iy.size, dtype=bool)
+            hit[inside] = part[py[inside], px[inside]]
+            alive &= hit
+            if not alive.any():
+                break
+            total += alive
+    out[iy, ix] = total
+    return out
+
+
+def short_track_mask(part: np.ndarray, angle_deg: float,
+                     fraction: float = SHORT_TRACK_FRACTION) -> np.ndarray:
+    """Part voxels whose chord is at most ``fraction`` of the longest (see module doc).
+
+    Parameters
+    ----------
+    part : numpy.ndarray
+        bool part mask ``(ny, nx)``.
+    angle_deg : float
+        Hatch direction [deg from +x].
+    fraction : float, optional
+        Fraction of the longest chord, default 1/3.
+
+    Returns
+    -------
+    numpy.ndarray
+        bool ``(ny, nx)``.
+    """
+    lengths = track_lengths(part, angle_deg)
+    if not np.isfinite(lengths).any():
+        return np.zeros(lengths.shape, dtype=bool)
+    longest = np.nanmax(lengths)
+    with np.errstate(invalid='ignore'):
+        return np.isfinite(lengths) & (lengths <= fraction * longest + 1e-9)
+
+
+def region_masks(part: np.ndarray, angle_deg: float,
+                 interior_depth: int = INTERIOR_DEPTH,
+                 short_fraction: float = SHORT_TRACK_FRACTION) -> Dict[str, np.ndarray]:
+    """Masks ``all``, ``interior``, ``edge`` and ``short`` of a layer, each ``(ny, nx)``."""
+    part = regions.as_mask_2d(part)
+    return {
+        'all': part,
+        'interior': regions.interior_mask(part, depth=interior_depth),
+        'edge': regions.edge_mask(part),
+        'short': short_track_mask(part, angle_deg, short_fraction),
+    }
+
+
+# --------------------------------------------------------------------------- params
+
+
+def read_params(run_dir: PathLike) -> Dict[str, Any]:
+    """Read ``params.yaml`` of a run (empty dict if missing, not a mapping or unreadable)."""
+    path = Path(run_dir) / 'params.yaml'
+    try:
+        data = yaml.safe_load(path.read_text())
+    except (OSError, yaml.YAMLError):
+        return {}
+    return data if isinstance(data, dict) else {}
+
+
+def _find_key(data: Any, names: Sequence[str]) -> Any:
+    """First value found under one of ``names`` in nested dicts (breadth first)."""
+    queue = [data]
+    while queue:
+        cur = queue.pop(0)
+        if isinstance(cur, dict):
+            for name in names:
+                if name in cur and not isinstance(cur[name], dict):
+                    return cur[name]
+            queue.extend(v for v in cur.values() if isinstance(v, dict))
+    return None
+
+
+def _as_float(value: Any) -> Optional[float]:
+    if isinstance(value, bool) or value is None:
+        return None
+    try:
+        out = float(value)
+    except (TypeError, ValueError):
+        return None
+    return out if math.isfinite(out) else None
+
+
+def _as_int(value: Any) -> Optional[int]:
+    out = _as_float(value)
+    return None if out is None else int(out)
+
+
+def _part_name(params: Dict[str, Any]) -> str:
+    name = _find_key(params, ('part', 'part_name', 'name'))
+    return str(name) if name is not None else ''
+
+
+def hatch_angle_of_layer(params: Dict[str, Any], layer: int) -> float:
+    """Hatch direction of ``layer`` [deg from +x, in 0..180] from the run parameters.
+
+    ``hatch_angle`` and ``layer_rotation`` are looked for anywhere in
+    ``params`` (nested mappings too); missing ones take the part's default
+    (prism 90 and 0, half ellipsoid 0 and 67, others 0 and 0).
+    """
+    name = Path(_part_name(params)).stem
+    a0, rot = _PART_HATCH.get(name, (0.0, 0.0))
+    angle = _as_float(_find_key(params, ('hatch_angle',)))
+    rotation = _as_float(_find_key(params, ('layer_rotation', 'rotation')))
+    a0 = a0 if angle is None else angle
+    rot = rot if rotation is None else rotation
+    return float((a0 + int(layer) * rot) % 180.0)
+
+
+# --------------------------------------------------------------------------- metrics
+
+
+def _mean(values: np.ndarray) -> float:
+    v = values[np.isfinite(values)]
+    return float(v.mean()) if v.size else math.nan
+
+
+def _rms(values: np.ndarray) -> float:
+    v = values[np.isfinite(values)]
+    return float(np.sqrt(np.mean(v * v))) if v.size else math.nan
+
+
+def layer_metrics(y_s: np.ndarray, counts: np.ndarray, shape: Tuple[int, int],
+                  angle_deg: float, reference: Optional[float],
+                  power: Optional[np.ndarray] = None) -> Dict[str, Any]:
+    """Metrics of one layer (the per-layer entry of ``summary.json``, map and power parts).
+
+    Parameters
+    ----------
+    y_s : array_like
+        Voxel map, row-major ``ny * nx``, NaN = no sample.
+    counts : array_like
+        Samples per voxel; ``counts > 0`` is the part mask.
+    shape : tuple of int
+        ``(ny, nx)``.
+    angle_deg : float
+        Hatch direction of the layer [deg], for the short-track region.
+    reference : float or None
+        y_d; None or NaN gives NaN errors.
+    power : array_like, optional
+        Power table used for the layer, NaN already replaced by nominal; None
+        leaves the power metrics out.
+
+    Returns
+    -------
+    dict
+        ``n_<region>`` voxel counts, ``n_measured`` (part voxels with a finite
+        value), ``y_<region>`` means, ``rms_error_<region>`` (RMS of
+        ``y_s - y_d`` over the region's measured voxels) and, with ``power``,
+        ``u_<region>`` means [W]. Region ``all`` is written without suffix
+        (``y_mean``, ``u_mean``, ``rms_error``).
+    """
+    ny, nx = int(shape[0]), int(shape[1])
+    y = np.asarray(y_s, dtype=np.float64).ravel()
+    c = np.asarray(counts).ravel()
+    if y.size != ny * nx or c.size != ny * nx:
+        raise ValueError(f'map has {y.size} values and {c.size} counts, grid needs {ny * nx}')
+    y = y.reshape(ny, nx)
+    part = (c > 0).reshape(ny, nx)
+    masks = region_masks(part, angle_deg)
+    ref = _as_float(reference)
+    err = y - ref if ref is not None else np.full_like(y, np.nan)
+    out: Dict[str, Any] = {'n_measured': int(np.count_nonzero(part & np.isfinite(y)))}
+    u = None
+    if power is not None:
+        u = np.asarray(power, dtype=np.float64).ravel()
+        if u.size != ny * nx:
+            raise ValueError(f'power has {u.size} values, grid needs {ny * nx}')
+        u = u.reshape(ny, nx)
+    for region in REGIONS:
+        m = masks[region]
+        suffix = '' if region == 'all' else '_' + region
+        out['n' + (suffix or '_part')] = int(np.count_nonzero(m))
+        out['y' + (suffix or '_mean')] = _mean(y[m])
+        out['rms_error' + suffix] = _rms(err[m])
+        if u is not None:
+            out['u' + (suffix or '_mean')] = _mean(u[m])
+    return out
+
+
+def _auto_reference(y: np.ndarray, part: np.ndarray) -> Optional[float]:
+    """Median of the interior (depth 3) finite values, else of the part (SILC's 'auto')."""
+    interior = regions.interior_mask(part, depth=INTERIOR_DEPTH)
+    for m in (interior, part):
+        v = y[m & np.isfinite(y)]
+        if v.size:
+            return float(np.median(v))
+    return None
+
+
+@dataclass
+class RunData:
+    """Maps and power tables of a run directory, loaded once.
+
+    Attributes
+    ----------
+    run_dir : Path
+    params : dict
+        ``params.yaml`` (empty if missing).
+    grid : VoxelGrid
+    layers : list of int
+        Layers with a map file, ascending.
+    maps : dict of int to LayerResult
+    powers : dict of int to PowerFile
+        Power files (any layer, with or without a map).
+    nominal_power : float or None
+    control_start : int or None
+        First closed-loop layer (None for an open-loop run).
+    """
+
+    run_dir: Path
+    params: Dict[str, Any]
+    grid: VoxelGrid
+    layers: List[int]
+    maps: Dict[int, Any]
+    powers: Dict[int, PowerFile]
+    nominal_power: Optional[float]
+    control_start: Optional[int]
+
+    @property
+    def shape(self) -> Tuple[int, int]:
+        """``(ny, nx)`` of the grid."""
+        return (int(self.grid.ny), int(self.grid.nx))
+
+    def part_mask(self, layer: int) -> np.ndarray:
+        """Part mask ``(ny, nx)`` of ``layer`` (``counts > 0``)."""
+        return (np.asarray(self.maps[layer].counts).reshape(self.shape) > 0)
+
+    def power_of_layer(self, layer: int) -> np.ndarray:
+        """Power table used for ``layer`` [W] ``(ny * nx,)``, nominal where NaN or no file."""
+        pf = self.powers.get(layer)
+        n = self.grid.num_voxels
+        if pf is not None and pf.power.size == n:
+            return pf.filled()
+        nominal = self.nominal_power if self.nominal_power is not None else math.nan
+        return np.full(n, nominal)
+
+    def angle(self, layer: int) -> float:
+        """Hatch direction of ``layer`` [deg]."""
+        return hatch_angle_of_layer(self.params, layer)
+
+
+def load_run(run_dir: PathLike) -> RunData:
+    """Load the maps, power tables and parameters of a run directory.
+
+    Raises
+    ------
+    FileNotFoundError
+        If ``run_dir`` does not exist.
+    ValueError
+        If it holds no ``layers/layer_<l>.npz`` or no grid can be found.
+    """
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise FileNotFoundError(f'run directory {run_dir} does not exist')
+    layer_dir = run_dir / 'layers'
+    files = list_layer_npz(layer_dir) if layer_dir.is_dir() else []
+    if not files:
+        raise ValueError(f'no layer maps (layers/layer_<l>.npz) in {run_dir}')
+    params = read_params(run_dir)
+    maps = {layer: load_layer_npz(p) for layer, p in files}
+    powers = {layer: load_power_npz(p) for layer, p in list_power_npz(layer_dir)}
+    grid = next((m.grid for m in maps.values() if m.grid is not None), None)
+    if grid is None:
+        grid = next((p.grid for p in powers.values() if p.grid is not None), None)
+    if grid is None:
+        g = params.get('grid') if isinstance(params.get('grid'), dict) else None
+        try:
+            grid = VoxelGrid.from_dict(g) if g else None
+        except (KeyError, TypeError, ValueError):
+            grid = None
+    if grid is None:
+        raise ValueError(f'no voxel grid in the layer files or params.yaml of {run_dir}')
+    for layer, m in maps.items():
+        if np.asarray(m.y_s).size != grid.num_voxels:
+            raise ValueError(f'layer {layer} map has {np.asarray(m.y_s).size} voxels, '
+                             f'the grid has {grid.num_voxels}')
+    nominal = next((p.nominal_power for p in powers.values()), None)
+    if nominal is None:
+        nominal = _as_float(_find_key(params, ('nominal_power',)))
+    if nominal is None:
+        nominal = _as_float(_find_key(params, ('power',)))
+    open_loop = _find_key(params, ('open_loop',))
+    start = _as_int(_find_key(params, ('control_start', 'start_layer')))
+    if open_loop is True:
+        start = None
+    return RunData(run_dir=run_dir, params=params, grid=grid, layers=sorted(maps),
+                   maps=maps, powers=powers, nominal_power=nominal, control_start=start)
+
+
+def _run_reference(run: RunData, override: Optional[float]) -> Tuple[Optional[float], str]:
+    """Return the reference y_d of a run and where it came from."""
+    if _as_float(override) is not None:
+        return float(override), 'given'
+    refs = [p.reference for _, p in sorted(run.powers.items()) if math.isfinite(p.reference)]
+    if refs:
+        return float(refs[-1]), 'power tables'
+    ref = _as_float(_find_key(run.params, ('reference',)))
+    if ref is not None:
+        return ref, 'params.yaml'
+    layers = run.layers
+    if run.control_start is not None and (run.control_start - 1) in run.maps:
+        base = run.control_start - 1
+    else:
+        before = [layer for layer in layers
+                  if run.control_start is None or layer < run.control_start]
+        base = before[-1] if before else layers[-1]
+    y = np.asarray(run.maps[base].y_s, dtype=np.float64).reshape(run.shape)
+    ref = _auto_reference(y, run.part_mask(base))
+    return ref, f'auto: interior median of layer {base}'
+
+
+def _settling_layer(layers: List[int], means: List[float], reference: Optional[float],
+                    start: Optional[int]) -> Optional[int]:
+    """First layer (>= start) from which every later region mean is within 10 % of y_d."""
+    if reference is None or not layers:
+        return None
+    first = None
+    for layer, mean in zip(layers, means):
+        if start is not None and layer < start:
+            continue
+        ok = math.isfinite(mean) and abs(mean - reference) <= WITHIN_FRACTION * abs(reference)
+        if ok and first is None:
+            first = layer
+        elif not ok:
+            first = None
+    return first
+
+
+def _jsonable(value: Any) -> Any:
+    """Plain JSON types, NaN and inf as None."""
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        return float(value) if math.isfinite(value) else None
+    if isinstance(value, np.ndarray):
+        return _jsonable(value.tolist())
+    if value is None or isinstance(value, str):
+        return value
+    return str(value)
+
+
+def summarize_run(run_dir: PathLike, reference: Optional[float] = None,
+                  window_start: Optional[int] = None) -> Dict[str, Any]:
+    """Per-layer metrics of a run directory (the content of ``summary.json``).
+
+    Parameters
+    ----------
+    run_dir : str or Path
+        The run directory.
+    reference : float, optional
+        y_d to measure errors against. Default: the reference in the power
+        tables, else ``reference`` of ``params.yaml`` if a number, else the
+        SILC 'auto' rule (median over the interior of the last open-loop layer).
+        Give the closed-loop run's y_d when summarising an open-loop run for
+        comparison.
+    window_start : int, optional
+        First layer of the evaluation window of the run totals; default
+        ``control_start + 10`` (the paper's "by layer 20"), or the last layer
+        when the run is shorter, or 0 for an open-loop run.
+
+    Returns
+    -------
+    dict
+        ``version``, ``run_dir``, ``part``, ``grid``, ``control_start``,
+        ``nominal_power``, ``reference``, ``reference_source``, ``regions``
+        (definitions), ``layers`` (one dict per layer with a map: ``layer``,
+        ``hatch_angle``, ``controlled``, ``has_power_table``,
+        ``samples_received``, ``samples_expected`` and the keys of
+        :func:`layer_metrics`, power included, plus ``within_10pct_<region>``)
+        and ``totals`` (over the window: pooled ``rms_error`` and
+        ``rms_error_edge``, ``mean_abs_edge_error`` = mean over layers of
+        ``|y_edge - y_d|``, ``settling_layer_<region>`` = first layer from
+        ``control_start`` on after which the region mean stays within 10 %,
+        final ``u_edge`` and ``u_interior``).
+
+    Raises
+    ------
+    FileNotFoundError, ValueError
+        As :func:`load_run`.
+    """
+    run = load_run(run_dir)
+    ref, source = _run_reference(run, reference)
+    shape = run.shape
+    entries = []
+    pooled: Dict[str, List[np.ndarray]] = {'all': [], 'edge': []}
+    start = run.control_start
+    last = run.layers[-1]
+    if window_start is None:
+        window_start = 0 if start is None else min(start + 10, last)
+    for layer in run.layers:
+        m = run.maps[layer]
+        angle = run.angle(layer)
+        entry: Dict[str, Any] = {
+            'layer': layer, 'hatch_angle': angle,
+            'controlled': start is not None and layer >= start,
+            'has_power_table': layer in run.powers,
+            'samples_received': int(m.samples_received),
+            'samples_expected': int(m.samples_expected),
+        }
+        entry.update(layer_metrics(m.y_s, m.counts, shape, angle, ref,
+                                   run.power_of_layer(layer)))
+        for region in REGIONS:
+            key = 'y_mean' if region == 'all' else f'y_{region}'
+            mean = entry[key]
+            entry[f'within_10pct_{region}'] = (
+                None if ref is None or not math.isfinite(mean)
+                else bool(abs(mean - ref) <= WITHIN_FRACTION * abs(ref)))
+        if layer >= window_start and ref is not None:
+            y = np.asarray(m.y_s, dtype=np.float64).reshape(shape)
+            part = run.part_mask(layer)
+            err = (y - ref)
+            pooled['all'].append(err[part])
+            pooled['edge'].append(err[regions.edge_mask(part)])
+        entries.append(entry)
+    window = [e for e in entries if e['layer'] >= window_start]
+    totals: Dict[str, Any] = {'window_start': window_start, 'window_end': last}
+    for region, key in (('all', 'rms_error'), ('edge', 'rms_error_edge')):
+        vals = np.concatenate(pooled[region]) if pooled[region] else np.zeros(0)
+        totals[key] = _rms(vals)
+    edge_errs = [abs(e['y_edge'] - ref) for e in window
+                 if ref is not None and math.isfinite(e['y_edge'])]
+    totals['mean_abs_edge_error'] = float(np.mean(edge_errs)) if edge_errs else math.nan
+    layers = [e['layer'] for e in entries]
+    for region in REGIONS:
+        key = 'y_mean' if region == 'all' else f'y_{region}'
+        totals[f'settling_layer_{region}'] = _settling_layer(
+            layers, [e[key] for e in entries], ref, start if start is not None else 0)
+    settled = [totals[f'settling_layer_{r}'] for r in ('interior', 'edge', 'short')]
+    totals['settling_layer_regions'] = (None if any(s is None for s in settled)
+                                        else max(settled))
+    totals['final_u_edge'] = entries[-1]['u_edge']
+    totals['final_u_interior'] = entries[-1]['u_interior']
+    return _jsonable({
+        'version': _SUMMARY_VERSION,
+        'run_dir': str(run.run_dir),
+        'part': _part_name(run.params),
+        'grid': run.grid.to_dict(),
+        'control_start': start,
+        'nominal_power': run.nominal_power,
+        'reference': ref,
+        'reference_source': source,
+        'regions': {
+            'part': 'voxels with counts > 0 in the layer',
+            'edge': 'part voxels with a 4-neighbour outside the part',
+            'interior': f'part voxels at least {INTERIOR_DEPTH} voxels from the edge',
+            'short': (f'part voxels whose chord along the hatch direction is at most '
+                      f"{SHORT_TRACK_FRACTION:.3g} of the layer's longest"),
+            'interior_depth': INTERIOR_DEPTH,
+            'short_track_fraction': SHORT_TRACK_FRACTION,
+            'error': 'y_s - y_d',
+        },
+        'layers': entries,
+        'totals': totals,
+    })
+
+
+def write_summary(run_dir: PathLike, summary: Optional[Dict[str, Any]] = None,
+                  **kwargs) -> Path:
+    """Write ``RUN/summary.json`` atomically (NaN written as null).
+
+    Parameters
+    ----------
+    run_dir : str or Path
+        The run directory.
+    summary : dict, optional
+        A summary from :func:`summarize_run`; computed (with ``kwargs``) if None.
+    **kwargs
+        Passed to :func:`summarize_run`.
+
+    Returns
+    -------
+    Path
+        The written file.
+    """
+    if summary is None:
+        summary = summarize_run(run_dir, **kwargs)
+    text = json.dumps(_jsonable(summary), indent=1, allow_nan=False) + '\n'
+    return atomic_write(Path(run_dir) / SUMMARY_FILENAME, lambda f: f.write(text.encode()))
+
+
+def read_summary(path: PathLike) -> Dict[str, Any]:
+    """Read a ``summary.json`` (a run directory or the file itself)."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / SUMMARY_FILENAME
+    return json.loads(path.read_text())
+
+
+# --------------------------------------------------------------------------- bag check
+
+_MAP_KEYS = ('n_part', 'n_measured', 'n_interior', 'n_edge', 'n_short',
+             'y_mean', 'y_interior', 'y_edge', 'y_short',
+             'rms_error', 'rms_error_interior', 'rms_error_edge', 'rms_error_short')
+"""Map-derived keys of a summary layer entry, checked by :func:`check_summary_against_maps`."""
+
+
+def _diff(a: Any, b: Any) -> float:
+    fa = _as_float(a)
+    fb = _as_float(b)
+    if fa is None and fb is None:
+        return 0.0
+    if fa is None or fb is None:
+        return math.inf
+    return abs(fa - fb)
+
+
+def check_summary_against_maps(summary: Dict[str, Any],
+                               maps: Iterable[Tuple[int, Sequence[float], Sequence[int]]]
+                               ) -> float:
+    """Largest absolute difference between ``summary.json`` and voxel maps from the bag.
+
+    Every map-derived metric (region voxel counts, measured voxels, region
+    means and RMS errors) of each ``(layer, values, counts)`` is recomputed with
+    the summary's grid, hatch angle and reference and compared with the
+    summary's entry of that layer.
+
+    Parameters
+    ----------
+    summary : dict
+        From :func:`summarize_run` or :func:`read_summary`.
+    maps : iterable of (int, array_like, array_like)
+        ``(VoxelMap.layer, VoxelMap.values, VoxelMap.counts)``; if a layer
+        occurs more than once, the last one counts (the node's final map).
+
+    Returns
+    -------
+    float
+        The largest difference; ``inf`` when a map's layer is not in the
+        summary, a summary layer has no map, or one side is null and the other
+        a number. ``0.0`` for two empty sets.
+    """
+    grid = summary['grid']
+    shape = (int(grid['ny']), int(grid['nx']))
+    ref = summary.get('reference')
+    entries = {int(e['layer']): e for e in summary.get('layers', [])}
+    last = {int(layer): (values, counts) for layer, values, counts in maps}
+    if set(last) != set(entries):
+        return math.inf
+    worst = 0.0
+    for layer, (values, counts) in last.items():
+        e = entries[layer]
+        angle = e.get('hatch_angle')
+        got = layer_metrics(np.asarray(values, dtype=np.float64), np.asarray(counts), shape,
+                            0.0 if angle is None else float(angle), ref)
+        for key in _MAP_KEYS:
+            worst = max(worst, _diff(got[key], e.get(key)))
+    return worst

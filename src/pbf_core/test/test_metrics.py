@@ -1,0 +1,276 @@
+"""Tests of pbf_core.metrics on synthetic run directories with hand-computed numbers."""
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+from pbf_core import metrics
+from pbf_core.grid import VoxelGrid
+from pbf_core.voxelize import LayerResult, load_layer_npz, save_layer_npz
+import pytest
+import yaml
+
+# Grid 14 x 10, part = rectangle ix 1..10, iy 1..8 (80 voxels) plus a tail
+# ix 11..12, iy 4..5 (4 voxels): 84 part voxels.
+#  edge: the rectangle's ring (32) minus (10, 4), (10, 5) (their right neighbour is the
+#        tail) plus the 4 tail voxels = 34;
+#  interior (>= 3 from the edge): ix 4..8, iy 4..5 = 10 voxels (ix 8 is 4 steps from
+#        (11, 3), outside, now that the tail covers (11, 4));
+#  short (hatch along y): rectangle columns have chord 8, tail columns chord 2 <= 8 / 3,
+#        so short = the 4 tail voxels.
+GRID = VoxelGrid(-1.0, -2.0, 0.5, 14, 10)
+SHAPE = (10, 14)
+
+
+def part_mask() -> np.ndarray:
+    m = np.zeros(SHAPE, dtype=bool)
+    m[1:9, 1:11] = True
+    m[4:6, 11:13] = True
+    return m
+
+
+def tail_mask() -> np.ndarray:
+    m = np.zeros(SHAPE, dtype=bool)
+    m[4:6, 11:13] = True
+    return m
+
+
+def edge_mask_by_hand() -> np.ndarray:
+    m = np.zeros(SHAPE, dtype=bool)
+    m[1, 1:11] = m[8, 1:11] = True
+    m[1:9, 1] = m[1:9, 10] = True
+    m[4:6, 10] = False
+    m |= tail_mask()
+    return m
+
+
+def interior_by_hand() -> np.ndarray:
+    m = np.zeros(SHAPE, dtype=bool)
+    m[4:6, 4:9] = True
+    return m
+
+
+def layer_map(base: float, edge: float, tail: float) -> np.ndarray:
+    """Map: ``base`` on the part, ``edge`` on edge voxels, ``tail`` on the tail."""
+    y = np.full(SHAPE, np.nan)
+    part = part_mask()
+    y[part] = base
+    y[edge_mask_by_hand()] = edge
+    y[tail_mask()] = tail
+    return y
+
+
+def write_layer(run: Path, layer: int, y: np.ndarray, counts=None, samples=(100, 100)):
+    part = np.isfinite(y)
+    if counts is None:
+        counts = np.where(part, 2, 0).astype(np.uint32)
+    res = LayerResult(layer=layer, feature='area', unit='px', y_t=np.zeros(4),
+                      y_s=y.ravel(), counts=np.asarray(counts).ravel(),
+                      planned=np.asarray(counts).ravel(), samples_received=samples[0],
+                      samples_expected=samples[1], grid=GRID)
+    save_layer_npz(res, run / 'layers')
+
+
+def make_run(tmp_path: Path, name: str = 'run', params=None) -> Path:
+    """Four layers, control from layer 2, reference 40, nominal 250 W.
+
+    layer 0, 1: interior 40, edge 50, tail 70 (no power file, nominal);
+    layer 2: 40, edge 43, tail 50 (power file: edge 230 W, rest NaN = nominal);
+    layer 3: 41 everywhere (power file: edge 220 W, tail 210 W, rest 245 W).
+    """
+    run = tmp_path / name
+    run.mkdir()
+    if params is None:
+        params = {'part': 'synthetic', 'layers': 4, 'control_start': 2, 'gamma': 0.2,
+                  'reference': 40.0, 'nominal_power': 250.0, 'hatch_angle': 90.0,
+                  'layer_rotation': 0.0}
+    (run / 'params.yaml').write_text(yaml.safe_dump(params))
+    write_layer(run, 0, layer_map(40, 50, 70))
+    write_layer(run, 1, layer_map(40, 50, 70))
+    write_layer(run, 2, layer_map(40, 43, 50))
+    write_layer(run, 3, layer_map(41, 41, 41))
+    p2 = np.full(SHAPE, np.nan)
+    p2[edge_mask_by_hand()] = 230.0
+    metrics.save_power_npz(metrics.power_npz_path(run / 'layers', 2), p2, 2, GRID,
+                           250.0, 100.0, 300.0, 40.0)
+    p3 = np.full(SHAPE, 245.0)
+    p3[edge_mask_by_hand()] = 220.0
+    p3[tail_mask()] = 210.0
+    metrics.save_power_npz(metrics.power_npz_path(run / 'layers', 3), p3, 3, GRID,
+                           250.0, 100.0, 300.0, 40.0)
+    return run
+
+
+def test_regions_match_hand_masks():
+    masks = metrics.region_masks(part_mask(), 90.0)
+    np.testing.assert_array_equal(masks['edge'], edge_mask_by_hand())
+    np.testing.assert_array_equal(masks['interior'], interior_by_hand())
+    np.testing.assert_array_equal(masks['short'], tail_mask())
+    assert masks['all'].sum() == 84
+
+
+def test_track_lengths_axis_aligned_and_prism_last_third():
+    lengths = metrics.track_lengths(part_mask(), 90.0)
+    assert lengths[2, 3] == 8 and lengths[4, 11] == 2 and math.isnan(lengths[0, 0])
+    lengths = metrics.track_lengths(part_mask(), 0.0)
+    assert lengths[4, 5] == 12 and lengths[1, 5] == 10
+    # Prism-like triangle: column ix has height 9 - ix; chords <= 9 / 3 are the last
+    # three columns, i.e. the last third of the x-extent (towards the apex).
+    tri = np.zeros((9, 9), dtype=bool)
+    for ix in range(9):
+        tri[:9 - ix, ix] = True
+    short = metrics.short_track_mask(tri, 90.0)
+    assert set(np.nonzero(short.any(axis=0))[0]) == {6, 7, 8}
+    assert short[:, 6:].sum() == tri[:, 6:].sum()
+    # Diagonal tracks through a 5 x 5 square: the centre's chord is about 5 sqrt(2) voxel
+    # lengths (7 unit steps), the corners off the diagonal have 1.
+    sq = np.ones((5, 5), dtype=bool)
+    d = metrics.track_lengths(sq, 45.0)
+    assert d[2, 2] == 7 and d[0, 4] == 1 and d[4, 0] == 1
+
+
+def test_layer_metrics_hand_computed():
+    y = layer_map(40, 50, 70)
+    counts = np.where(part_mask(), 3, 0)
+    power = np.full(SHAPE, 250.0)
+    power[edge_mask_by_hand()] = 230.0
+    m = metrics.layer_metrics(y.ravel(), counts.ravel(), SHAPE, 90.0, 40.0, power.ravel())
+    assert (m['n_part'], m['n_edge'], m['n_interior'], m['n_short']) == (84, 34, 10, 4)
+    assert m['n_measured'] == 84
+    # 30 edge voxels at 50, 4 tail voxels at 70, 50 others at 40
+    assert m['y_mean'] == pytest.approx(3780 / 84)
+    assert m['y_edge'] == pytest.approx(1780 / 34)
+    assert m['y_interior'] == pytest.approx(40.0)
+    assert m['y_short'] == pytest.approx(70.0)
+    assert m['rms_error'] == pytest.approx(math.sqrt(6600 / 84))
+    assert m['rms_error_edge'] == pytest.approx(math.sqrt(6600 / 34))
+    assert m['rms_error_interior'] == pytest.approx(0.0)
+    assert m['rms_error_short'] == pytest.approx(30.0)
+    assert m['u_mean'] == pytest.approx((34 * 230 + 50 * 250) / 84)
+    assert m['u_edge'] == pytest.approx(230.0)
+    assert m['u_interior'] == pytest.approx(250.0)
+    no_ref = metrics.layer_metrics(y.ravel(), counts.ravel(), SHAPE, 90.0, None)
+    assert math.isnan(no_ref['rms_error']) and 'u_mean' not in no_ref
+    with pytest.raises(ValueError, match='grid needs'):
+        metrics.layer_metrics(y.ravel()[:-1], counts.ravel(), SHAPE, 90.0, 40.0)
+
+
+def test_power_npz_roundtrip(tmp_path):
+    p = np.full(GRID.num_voxels, np.nan)
+    p[3] = 200.0
+    path = metrics.save_power_npz(tmp_path / 'layers' / 'power_7.npz', p, 7, GRID,
+                                  250.0, 100.0, 300.0, None)
+    assert path.exists() and sorted(x.name for x in path.parent.iterdir()) == ['power_7.npz']
+    pf = metrics.load_power_npz(path)
+    assert pf.layer == 7 and pf.grid.same_as(GRID) and math.isnan(pf.reference)
+    assert (pf.nominal_power, pf.min_power, pf.max_power) == (250.0, 100.0, 300.0)
+    np.testing.assert_array_equal(np.isnan(pf.power), np.isnan(p))
+    assert pf.filled()[3] == 200.0 and pf.filled()[0] == 250.0
+    assert metrics.list_power_npz(tmp_path / 'layers') == [(7, path)]
+    metrics.save_power_npz(tmp_path / 'g.npz', [1.0, 2.0], 0, None, 1, 0, 2)
+    assert metrics.load_power_npz(tmp_path / 'g.npz').grid is None
+    with pytest.raises(ValueError, match='voxels'):
+        metrics.save_power_npz(tmp_path / 'bad.npz', [1.0], 0, GRID, 1, 0, 2)
+
+
+def test_summarize_run(tmp_path):
+    run = make_run(tmp_path)
+    s = metrics.summarize_run(run)
+    assert s['reference'] == 40.0 and s['reference_source'] == 'power tables'
+    assert s['control_start'] == 2 and s['nominal_power'] == 250.0
+    assert [e['layer'] for e in s['layers']] == [0, 1, 2, 3]
+    e0, e1, e2, e3 = s['layers']
+    assert e0['y_mean'] == pytest.approx(45.0) and e0['y_short'] == pytest.approx(70.0)
+    assert e0['u_mean'] == 250.0 and not e0['has_power_table'] and not e0['controlled']
+    assert e0['samples_received'] == 100 and e0['samples_expected'] == 100
+    assert e2['u_edge'] == 230.0 and e2['u_interior'] == 250.0 and e2['controlled']
+    assert e3['u_short'] == 210.0 and e3['u_interior'] == 245.0
+    assert e3['u_edge'] == pytest.approx((30 * 220 + 4 * 210) / 34)
+    assert e2['y_edge'] == pytest.approx((30 * 43 + 4 * 50) / 34)
+    assert e2['within_10pct_edge'] and not e2['within_10pct_short']
+    assert e0['within_10pct_interior'] and not e0['within_10pct_edge']
+    t = s['totals']
+    assert t['settling_layer_interior'] == 2 and t['settling_layer_edge'] == 2
+    assert t['settling_layer_short'] == 3 and t['settling_layer_regions'] == 3
+    assert t['window_start'] == 3 and t['window_end'] == 3
+    assert t['rms_error'] == pytest.approx(1.0) and t['rms_error_edge'] == pytest.approx(1.0)
+    assert t['mean_abs_edge_error'] == pytest.approx(1.0)
+    assert t['final_u_edge'] < t['final_u_interior']
+    # a wider window, and an explicit reference
+    s2 = metrics.summarize_run(run, reference=41.0, window_start=2)
+    assert s2['reference_source'] == 'given' and s2['layers'][3]['rms_error'] == 0.0
+    assert s2['totals']['mean_abs_edge_error'] == pytest.approx(
+        (abs((30 * 43 + 4 * 50) / 34 - 41)) / 2)
+
+
+def test_reference_fallbacks(tmp_path):
+    params = {'part': 'synthetic', 'control_start': 2, 'nominal_power': 250.0,
+              'hatch_angle': 90.0, 'reference': 'auto'}
+    run = make_run(tmp_path, params=params)
+    for p in (run / 'layers').glob('power_*.npz'):
+        p.unlink()
+    s = metrics.summarize_run(run)
+    # auto: median of the interior of layer 1 (control_start - 1) = 40
+    assert s['reference'] == 40.0 and s['reference_source'].startswith('auto')
+    assert s['layers'][3]['u_mean'] == 250.0
+    (run / 'params.yaml').write_text(yaml.safe_dump({'reference': 42.5, 'open_loop': True,
+                                                     'control_start': 2}))
+    s = metrics.summarize_run(run)
+    assert s['reference'] == 42.5 and s['control_start'] is None
+    assert s['nominal_power'] is None and s['layers'][0]['u_mean'] is None
+    assert s['totals']['window_start'] == 0
+
+
+def test_write_summary_is_strict_json(tmp_path):
+    run = make_run(tmp_path)
+    # layer 4 is the bare rectangle: no tail, so no short-track voxels (mean = null)
+    y = np.full(SHAPE, np.nan)
+    y[1:9, 1:11] = 40.0
+    write_layer(run, 4, y)
+    path = metrics.write_summary(run)
+    assert path == run / 'summary.json'
+    text = path.read_text()
+    assert 'NaN' not in text and 'Infinity' not in text
+    data = json.loads(text)
+    assert data['layers'][4]['n_short'] == 0 and data['layers'][4]['y_short'] is None
+    assert data == metrics.read_summary(run)
+    assert not [p for p in run.iterdir() if p.name.endswith('.tmp')]
+
+
+def test_check_summary_against_maps(tmp_path):
+    run = make_run(tmp_path)
+    summary = json.loads(metrics.write_summary(run).read_text())
+    maps = []
+    for layer in range(4):
+        r = load_layer_npz(run / 'layers' / f'layer_{layer}.npz')
+        maps.append((layer, r.y_s.astype(np.float32), r.counts))
+    assert metrics.check_summary_against_maps(summary, maps) < 1e-4
+    bad = list(maps)
+    vals = bad[1][1].copy()
+    vals[np.nonzero(np.isfinite(vals))[0][0]] += 8.4
+    bad[1] = (1, vals, bad[1][2])
+    # voxel (1, 1) is an edge voxel: the edge mean moves by 8.4 / 34
+    assert metrics.check_summary_against_maps(summary, bad) >= 8.4 / 34 - 1e-6
+    assert metrics.check_summary_against_maps(summary, maps[:3]) == math.inf
+    assert metrics.check_summary_against_maps(summary, maps + [(9, vals, maps[0][2])]) \
+        == math.inf
+
+
+def test_hatch_angle_and_params(tmp_path):
+    assert metrics.hatch_angle_of_layer({'part': 'half_ellipsoid'}, 2) == pytest.approx(134.0)
+    assert metrics.hatch_angle_of_layer({'part': 'prism'}, 5) == 90.0
+    nested = {'scan': {'hatch_angle': 10, 'layer_rotation': 67}}
+    assert metrics.hatch_angle_of_layer(nested, 3) == pytest.approx(31.0)
+    assert metrics.hatch_angle_of_layer({}, 3) == 0.0
+    (tmp_path / 'params.yaml').write_text('- not a mapping\n')
+    assert metrics.read_params(tmp_path) == {}
+    assert metrics.read_params(tmp_path / 'missing') == {}
+
+
+def test_bad_run_dirs(tmp_path):
+    with pytest.raises(FileNotFoundError, match='does not exist'):
+        metrics.summarize_run(tmp_path / 'nope')
+    (tmp_path / 'empty').mkdir()
+    with pytest.raises(ValueError, match='no layer maps'):
+        metrics.summarize_run(tmp_path / 'empty')
