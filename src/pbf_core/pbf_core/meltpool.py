@@ -179,8 +179,8 @@ def blob_area(frames: np.ndarray, threshold: int = DEFAULT_THRESHOLD,
 
     The whole stack is labelled in one OpenCV call: the frames are tiled
     vertically with one zero row and one zero column between them, which no
-    4- or 8-connected component can cross, and each component is assigned to
-    the frame holding its top row.
+    4- or 8-connected component can cross, runs of empty rows are shortened to
+    one row, and each component is assigned to the frame holding its top row.
 
     Parameters
     ----------
@@ -207,11 +207,21 @@ def blob_area(frames: np.ndarray, threshold: int = DEFAULT_THRESHOLD,
         return out
     tiled = np.zeros((k, h + 1, w + 1), dtype=np.uint8)
     tiled[:, :h, :w] = _binary(stack, thr)
+    img = tiled.reshape(k * (h + 1), w + 1)
+    # Drop all-zero rows except the first after a melt-pool row: runs of empty rows
+    # become one separator row, so no component joins or splits, and the labelled
+    # image is a few rows per frame instead of h + 1 (about 3x faster than per frame).
+    any_row = img.any(axis=1)
+    keep = any_row.copy()
+    keep[1:] |= any_row[:-1]
+    rows = np.flatnonzero(keep)
+    if rows.size == 0:
+        return out
     n, _, stats, _ = cv2.connectedComponentsWithStats(
-        tiled.reshape(k * (h + 1), w + 1), connectivity=connectivity, ltype=cv2.CV_32S)
+        np.ascontiguousarray(img[rows]), connectivity=connectivity, ltype=cv2.CV_32S)
     if n > 1:
         comp = stats[1:]
-        frame_of = comp[:, cv2.CC_STAT_TOP] // (h + 1)
+        frame_of = rows[comp[:, cv2.CC_STAT_TOP]] // (h + 1)
         np.maximum.at(out, frame_of, comp[:, cv2.CC_STAT_AREA].astype(np.float64))
     return out
 

@@ -42,6 +42,7 @@ publisher arrive in order, so an out-of-order frame means a second or replayed
 source whose data cannot be trusted; its sample stays missing.
 """
 
+import array
 import dataclasses
 import json
 import math
@@ -392,12 +393,14 @@ class LayerAccumulator:
         h, w = self.frame_shape
         self._frame_bytes = h * w
         self._y_t = np.full(self.num_samples, np.nan)
-        self._seen = np.zeros(self.num_samples, dtype=bool)
+        self._seen = bytearray(self.num_samples)
         self._max_seen = -1
         self._received = 0
-        self._batch = np.empty((int(batch_size), h, w), dtype=np.uint8)
-        self._batch_flat = self._batch.reshape(int(batch_size), h * w)
-        self._batch_samples = np.empty(int(batch_size), dtype=np.int64)
+        self._batch_size = int(batch_size)
+        self._batch = np.empty((self._batch_size, h, w), dtype=np.uint8)
+        self._batch_flat = self._batch.reshape(self._batch_size, h * w)
+        self._batch_mv = memoryview(self._batch_flat.reshape(-1))
+        self._batch_samples = [0] * self._batch_size
         self._batch_n = 0
         self._rejects = dict.fromkeys(REJECT_REASONS, 0)
         self._off_grid = 0
@@ -468,18 +471,28 @@ class LayerAccumulator:
         h, w = self.frame_shape
         if height != h or width != w:
             return self._reject('wrong_size')
-        if isinstance(image, np.ndarray):
-            data = image
-            if data.dtype != np.uint8:
+        fb = self._frame_bytes
+        kind = type(image)
+        if (step is None or step == w) and (kind is bytes or kind is bytearray or (
+                kind is array.array and image.itemsize == 1)):
+            # Fast path for message data: one memcpy into the batch buffer.
+            if len(image) != fb:
                 return self._reject('wrong_size')
+            data = None
+            row = w
         else:
-            try:
-                data = np.frombuffer(image, dtype=np.uint8)
-            except TypeError:
-                data = np.asarray(image, dtype=np.uint8)
-        row = w if step is None else int(step)
-        if data.size != h * row or row < w:
-            return self._reject('wrong_size')
+            if isinstance(image, np.ndarray):
+                data = image
+                if data.dtype != np.uint8:
+                    return self._reject('wrong_size')
+            else:
+                try:
+                    data = np.frombuffer(image, dtype=np.uint8)
+                except (TypeError, ValueError):
+                    data = np.asarray(image, dtype=np.uint8)
+            row = w if step is None else int(step)
+            if data.size != h * row or row < w:
+                return self._reject('wrong_size')
         if not 0 <= sample < self.num_samples:
             return self._reject('out_of_range')
         sample = int(sample)
@@ -488,13 +501,15 @@ class LayerAccumulator:
         if sample < self._max_seen:
             return self._reject('out_of_order')
         i = self._batch_n
-        if row == w:
+        if data is None:
+            self._batch_mv[i * fb:(i + 1) * fb] = image
+        elif row == w:
             self._batch_flat[i] = data.reshape(-1)
         else:
             self._batch[i] = data.reshape(h, row)[:, :w]
         self._batch_samples[i] = sample
         self._batch_n = i + 1
-        self._seen[sample] = True
+        self._seen[sample] = 1
         self._max_seen = sample
         self._received += 1
         if self.registration == 'xy':
@@ -502,7 +517,7 @@ class LayerAccumulator:
             self._voxel[sample] = v
             if v < 0:
                 self._off_grid += 1
-        if self._batch_n == self._batch.shape[0]:
+        if self._batch_n == self._batch_size:
             self._flush()
         return 'ok'
 
@@ -522,7 +537,7 @@ class LayerAccumulator:
         n = self._batch_n
         if n:
             values = meltpool.compute_feature(self.feature, self._batch[:n], self.threshold)
-            self._y_t[self._batch_samples[:n]] = values
+            self._y_t[np.asarray(self._batch_samples[:n], dtype=np.int64)] = values
             self._batch_n = 0
 
     def add_features(self, samples: np.ndarray, values: np.ndarray) -> int:
@@ -561,7 +576,7 @@ class LayerAccumulator:
             elif s < self._max_seen:
                 self._reject('out_of_order')
             else:
-                self._seen[s] = True
+                self._seen[s] = 1
                 self._max_seen = s
                 self._received += 1
                 self._y_t[s] = v
@@ -582,7 +597,7 @@ class LayerAccumulator:
         self._flush()
         self._finished = True
         y_t = self._y_t.copy()
-        received = self._seen
+        received = np.frombuffer(bytes(self._seen), dtype=np.uint8).astype(bool)
         if self.registration == 'sample':
             y_s, counts = _average_received(self._q, self._pattern, self._planned, y_t,
                                             received)

@@ -63,6 +63,17 @@ def test_blob_area_does_not_join_frames_in_the_tiling():
     diag[:, [0, 1, 2, 3], [0, 1, 2, 3]] = 200
     assert meltpool.blob_area(diag, connectivity=8).tolist() == [4.0, 4.0]
     assert meltpool.blob_area(diag, connectivity=4).tolist() == [1.0, 1.0]
+    # last row of one frame and first row of the next, same columns: two frames
+    edge = np.zeros((2, 8, 8), np.uint8)
+    edge[0, 7, :] = 200
+    edge[1, 0, :3] = 200
+    assert meltpool.blob_area(edge).tolist() == [8.0, 3.0]
+    # two blobs of one frame separated by empty rows stay two blobs
+    two = np.zeros((1, 16, 8), np.uint8)
+    two[0, 0:2, 2:5] = 200      # 6 px
+    two[0, 9:13, 2:4] = 200     # 8 px
+    assert meltpool.blob_area(two).tolist() == [8.0]
+    assert meltpool.area(two).tolist() == [14.0]
 
 
 def test_blob_area_matches_opencv_per_frame():

@@ -252,7 +252,7 @@ _values = st.one_of(
     st.sampled_from([math.nan, math.inf, -math.inf, 0.0, 40.0, 1e308, -1e308]))
 
 
-@settings(max_examples=150, deadline=None, derandomize=True)
+@settings(max_examples=150, deadline=None, derandomize=True, database=None)
 @given(maps=st.lists(st.lists(_values, min_size=N, max_size=N), min_size=1, max_size=4),
        gamma=st.floats(1e-3, 1e6), max_change=st.floats(1e-3, 1e3),
        bounds=st.tuples(st.floats(0.0, 400.0), st.floats(0.0, 400.0)),
@@ -276,7 +276,7 @@ def test_limits_hold_for_any_input(maps, gamma, max_change, bounds, reference, s
         prev = p
 
 
-@settings(max_examples=100, deadline=None, derandomize=True)
+@settings(max_examples=100, deadline=None, derandomize=True, database=None)
 @given(old=st.lists(st.floats(150.0, 350.0), min_size=1, max_size=20),
        target=st.lists(_values, min_size=20, max_size=20), max_change=st.floats(1e-6, 1e3))
 def test_limit_power_property(old, target, max_change):
