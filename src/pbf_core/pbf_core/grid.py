@@ -50,7 +50,7 @@ class VoxelGrid:
 
     @property
     def num_voxels(self) -> int:
-        """Number of voxels ``nx * ny``."""
+        """Return the number of voxels ``nx * ny``."""
         return int(self.nx) * int(self.ny)
 
     @property
