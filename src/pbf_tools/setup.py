@@ -23,6 +23,8 @@ setup(
         'console_scripts': [
             'ros2 = pbf_tools.ros2cli.main:main',
             'pbf = pbf_tools.cli:main',
+            'pbf_msg_talker = pbf_tools.ros2cli.peers:talker_main',
+            'pbf_msg_listener = pbf_tools.ros2cli.peers:listener_main',
         ],
     },
 )
