@@ -1,0 +1,151 @@
+"""Tests of pbf_tools.report on synthetic closed- and open-loop run directories."""
+
+import json
+from pathlib import Path
+
+from matplotlib import image as mpimg
+import numpy as np
+from pbf_core import metrics, regions
+from pbf_core.grid import VoxelGrid
+from pbf_core.voxelize import LayerResult, load_layer_npz, save_layer_npz
+from pbf_tools import report
+import pytest
+import yaml
+
+GRID = VoxelGrid(-1.0, -6.0, 0.5, 24, 24)
+NUM_LAYERS = 8
+START = 3
+REF = 40.0
+
+
+def prism_mask() -> np.ndarray:
+    """Triangle, base along y at x = 0, apex at (10, 0), on GRID."""
+    c = GRID.centres()
+    x, y = c[:, 0], c[:, 1]
+    inside = (x >= 0) & (x <= 10) & (np.abs(y) <= 5.0 * (1.0 - x / 10.0))
+    return inside.reshape(GRID.ny, GRID.nx)
+
+
+def make_run(tmp_path: Path, name: str, closed: bool) -> Path:
+    """Prism run: hot edges (+10 px) and short tracks (+15 px) in open loop.
+
+    In closed loop the excess halves every layer from ``START`` on and the power
+    table drops by the excess times 2 W/px on those voxels.
+    """
+    run = tmp_path / name
+    (run / 'layers').mkdir(parents=True)
+    params = {'part': 'prism', 'layers': NUM_LAYERS, 'gamma': 0.2, 'reference': REF,
+              'nominal_power': 250.0, 'control_start': START, 'open_loop': not closed}
+    (run / 'params.yaml').write_text(yaml.safe_dump(params))
+    part = prism_mask()
+    edge = regions.edge_mask(part)
+    short = metrics.short_track_mask(part, 90.0)
+    rng = np.random.default_rng(1)
+    for layer in range(NUM_LAYERS):
+        factor = 0.5 ** max(0, layer - START + 1) if closed else 1.0
+        excess = factor * (10.0 * edge + 15.0 * short)
+        y = np.where(part, REF + excess + rng.normal(0, 0.5, part.shape), np.nan)
+        counts = np.where(part, 3, 0).astype(np.uint32)
+        save_layer_npz(LayerResult(
+            layer=layer, feature='area', unit='px', y_t=np.zeros(3), y_s=y.ravel(),
+            counts=counts.ravel(), planned=counts.ravel(), samples_received=500,
+            samples_expected=500, grid=GRID), run / 'layers')
+        if closed and layer >= START:
+            learned = 10.0 * edge + 15.0 * short
+            power = np.where(part, 250.0 - 2.0 * learned * (1 - factor), np.nan)
+            metrics.save_power_npz(metrics.power_npz_path(run / 'layers', layer),
+                                   power.ravel(), layer, GRID, 250.0, 100.0, 300.0, REF)
+    return run
+
+
+def assert_not_blank(path: Path) -> None:
+    img = mpimg.imread(path)
+    assert img.ndim == 3 and img.shape[0] > 100 and img.shape[1] > 100
+    rgb = img[..., :3].reshape(-1, 3)
+    assert float(rgb.std()) > 0.05
+    assert len(np.unique(np.round(rgb * 255).astype(np.uint8), axis=0)) > 50
+
+
+@pytest.fixture(scope='module')
+def runs(tmp_path_factory):
+    base = tmp_path_factory.mktemp('runs')
+    return make_run(base, 'closed', True), make_run(base, 'open', False)
+
+
+def test_default_layers():
+    assert report.default_layers(list(range(30)), 10) == [0, 9, 20, 29]
+    assert report.default_layers(list(range(8)), 3) == [0, 2, 7]
+    assert report.default_layers(list(range(5)), None) == [0, 4]
+    assert report.default_layers([], 3) == []
+
+
+def test_render_single_run(runs):
+    closed, _ = runs
+    index = report.render_report(closed)
+    assert index == closed / 'report' / 'index.html'
+    out = index.parent
+    expected = ['maps_layer_0.png', 'maps_layer_2.png', 'maps_layer_7.png',
+                'regional_avg.png', 'regional_pwr.png', 'avg_all.png', 'avg_edge.png']
+    for name in expected:
+        assert_not_blank(out / name)
+        assert f'src="{name}"' in index.read_text()
+    text = index.read_text()
+    assert '<table>' in text and 'Key numbers' in text and 'gamma' in text
+    # summary.json written beside and consistent with the maps (as from the bag)
+    summary = json.loads((closed / 'summary.json').read_text())
+    maps = [(layer, load_layer_npz(closed / 'layers' / f'layer_{layer}.npz').y_s
+             .astype(np.float32), load_layer_npz(closed / 'layers' / f'layer_{layer}.npz')
+             .counts) for layer in range(NUM_LAYERS)]
+    assert metrics.check_summary_against_maps(summary, maps) < 1e-4
+    t = summary['totals']
+    assert t['final_u_edge'] < t['final_u_interior']
+    assert summary['layers'][0]['y_edge'] > summary['layers'][0]['y_interior'] + 5
+
+
+def test_render_compare_and_layers(runs):
+    closed, open_ = runs
+    report.render_report(closed, layers=[0])
+    index = report.render_report(closed, open_, layers=[1, 5])
+    out = index.parent
+    for name in ('maps_layer_1.png', 'maps_layer_5.png', 'avg_all.png', 'avg_edge.png'):
+        assert_not_blank(out / name)
+    text = index.read_text()
+    assert 'edge RMS error reduction vs compared run' in text
+    assert 'open (open loop)' in text and 'closed (closed loop from layer 3)' in text
+    # with compare the map figure has four panels: wider than the single-run one
+    single = mpimg.imread(out / 'maps_layer_0.png')
+    double = mpimg.imread(out / 'maps_layer_5.png')
+    assert double.shape[1] > 1.5 * single.shape[1]
+    # the compared run's summary uses this run's reference; the closed loop wins on edges
+    s_closed = metrics.summarize_run(closed)
+    window = s_closed['totals']['window_start']
+    s_open = metrics.summarize_run(open_, reference=REF, window_start=window)
+    assert s_open['totals']['window_start'] == window == NUM_LAYERS - 1
+    assert s_closed['totals']['rms_error_edge'] < 0.5 * s_open['totals']['rms_error_edge']
+    assert 'layers 7 to 7' in text
+
+
+def test_main_ok_and_errors(runs, tmp_path, capsys):
+    closed, open_ = runs
+    assert report.main([str(closed), '--compare', str(open_), '--layers', '0,7']) == 0
+    out = capsys.readouterr()
+    assert out.out.strip().endswith('index.html') and out.err == ''
+
+    def one_line_error(argv, code):
+        assert report.main(argv) == code
+        err = capsys.readouterr().err
+        assert err.startswith('pbf report: error:') and err.count('\n') == 1
+        assert 'Traceback' not in err
+        return err
+
+    assert 'does not exist' in one_line_error([str(tmp_path / 'missing')], 1)
+    (tmp_path / 'empty').mkdir()
+    assert 'no layer maps' in one_line_error([str(tmp_path / 'empty')], 1)
+    assert 'does not exist' in one_line_error(
+        [str(closed), '--compare', str(tmp_path / 'missing')], 1)
+    assert 'no map of layer' in one_line_error([str(closed), '--layers', '0,99'], 1)
+    assert '--layers' in one_line_error([str(closed), '--layers', 'a,b'], 2)
+    one_line_error([], 2)
+    one_line_error([str(closed), '--bogus'], 2)
+    assert report.main(['--help']) == 0
+    assert 'usage' in capsys.readouterr().out
