@@ -1,0 +1,218 @@
+"""Scanner bridge node: ``/pbf/power_table`` in, job files and ``/pbf/job`` out.
+
+For every layer it plans the scan (:func:`pbf_core.scanpath.plan_layer`), turns the power
+table into per-segment powers with the chosen look-up (:func:`pbf_core.jobfile.build_job`),
+writes ``scan_<layer>.xml`` and ``scan_<layer>.rtc5`` atomically into ``job_dir`` and
+publishes a LayerJob with the file's SHA-256.
+
+Safety: the job of layer l is written with the table for layer l when a valid one arrives;
+with the last good powers (nominal before any table) when the table is missing (open-loop
+layers, or no table ``table_timeout`` s after the previous layer ended), late (for a layer
+already written), or invalid (wrong grid or size; entries that are inf, negative or outside
+``[min_power, max_power]`` are replaced by the last good power of their voxel). Every change
+from the last good table is limited to ``max_change``; NaN means nominal, as in the message.
+No power outside ``[min_power, max_power]`` is ever written, and the reason for every
+substitution is logged.
+"""
+
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+from pbf_core import jobfile, rtc5
+from pbf_core.geometry import make_part
+from pbf_core.scanpath import part_grid, plan_layer, ScanParams
+from pbf_interfaces.msg import LayerDone, LayerJob, PowerTable
+from pbf_tools.conversions import float32_field, grid_from_msg, grid_to_msg
+from pbf_tools.noderun import run_node
+from pbf_tools.params import declare, Param
+from rclpy.node import Node
+
+from . import qos
+
+
+def _part_check(value: str) -> Optional[str]:
+    if value in ('prism', 'half_ellipsoid') or Path(value).is_file():
+        return None
+    return f'part must be prism, half_ellipsoid or an existing STL file, got {value!r}'
+
+
+PARAMS = (
+    Param('part', 'prism', 'part to build: prism, half_ellipsoid or an STL file path',
+          check=_part_check, read_only=True),
+    Param('num_layers', 30, 'layers to write (0 .. num_layers - 1); 0 = every layer of the part',
+          0, 1000000, read_only=True),
+    Param('first_layer', 0, 'first layer to write', 0, 1000000, read_only=True),
+    Param('layer_thickness', 0.04, 'layer thickness [mm]', 0.001, 1.0, read_only=True),
+    Param('hatch_spacing', 0.1, 'distance between tracks [mm]', 0.001, 10.0, read_only=True),
+    Param('hatch_angle', -1.0, "track direction of layer 0 [deg from +x]; -1 = the part's "
+          'default (prism 90)', -1.0, 180.0, read_only=True),
+    Param('layer_rotation', -1.0, "hatch rotation per layer [deg]; -1 = the part's default "
+          '(prism 0, half ellipsoid 67)', -1.0, 360.0, read_only=True),
+    Param('serpentine', True, 'alternate the direction of successive tracks', read_only=True),
+    Param('speed', 800.0, 'scan speed [mm/s]', 1.0, 20000.0, read_only=True),
+    Param('jump_speed', 2000.0, 'jump speed [mm/s]', 1.0, 50000.0, read_only=True),
+    Param('sample_rate', 2000.0, 'camera sample rate [Hz]', 1.0, 1.0e6, read_only=True),
+    Param('sampling', 'carry', 'camera clock over jumps (see pbf_core.scanpath)',
+          choices=('carry', 'restart'), read_only=True),
+    Param('voxel_size', 0.5, 'edge of the build-plate voxels [mm]', 0.01, 100.0,
+          read_only=True),
+    Param('grid_margin', 1.0, 'margin of the voxel grid around the part footprint [mm]',
+          0.0, 100.0, read_only=True),
+    Param('lookup', 'backward', 'power look-up P: one-step backward or forward',
+          choices=jobfile.LOOKUP_MODES, read_only=True),
+    Param('nominal_power', 250.0, 'nominal laser power [W]', 0.0, 10000.0, read_only=True),
+    Param('min_power', 150.0, 'lowest power ever written [W]', 0.0, 10000.0, read_only=True),
+    Param('max_power', 350.0, 'highest power ever written [W]', 0.0, 10000.0, read_only=True),
+    Param('max_change', 25.0, 'largest change of a voxel power between layers [W]',
+          1e-6, 10000.0),
+    Param('power_resolution', 0.1, 'power quantisation of the job file [W]', 1e-3, 10.0,
+          read_only=True),
+    Param('table_timeout', 30.0, 'seconds after a LayerDone to wait for the next table before '
+          'writing the job with the last good powers (0 = wait forever)', 0.0, 86400.0),
+    Param('job_dir', 'jobs', 'folder of the written job files', read_only=True),
+)
+
+
+class ScannerBridge(Node):
+    """Power tables and the scan plan to SCAN XML / RTC5 job files."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__('scanner_bridge', **kwargs)
+        self.values = v = declare(self, PARAMS)
+        if not v['min_power'] <= v['nominal_power'] <= v['max_power']:
+            raise ValueError('min_power <= nominal_power <= max_power must hold, got '
+                             f"{v['min_power']}, {v['nominal_power']}, {v['max_power']}")
+        self.part = make_part(v['part'], layer_thickness=v['layer_thickness'])
+        self.scan = ScanParams(
+            hatch_spacing=v['hatch_spacing'],
+            hatch_angle=None if v['hatch_angle'] < 0 else v['hatch_angle'],
+            layer_rotation=None if v['layer_rotation'] < 0 else v['layer_rotation'],
+            serpentine=v['serpentine'], speed=v['speed'], jump_speed=v['jump_speed'],
+            sample_rate=v['sample_rate'], sampling=v['sampling'], voxel_size=v['voxel_size'],
+            grid_margin=v['grid_margin'])
+        self.grid = part_grid(self.part, v['voxel_size'], v['grid_margin'])
+        n = v['num_layers'] or self.part.num_layers
+        self.end_layer = min(v['first_layer'] + n, self.part.num_layers)
+        self.job_dir = Path(v['job_dir']).expanduser().resolve()
+        self.job_dir.mkdir(parents=True, exist_ok=True)
+        self.last_good = np.full(self.grid.num_voxels, v['nominal_power'])
+        self.next_layer = v['first_layer']
+        self._plan = None
+        self._timer = None
+        self.pub = self.create_publisher(LayerJob, 'pbf/job', qos.LATCHED)
+        self.create_subscription(PowerTable, 'pbf/power_table', self.on_table,
+                                 qos.LATCHED_SUB)
+        self.create_subscription(LayerDone, 'pbf/layer_done', self.on_done, qos.LATCHED_SUB)
+        self.get_logger().info(
+            f'{self.part.name}: layers {v["first_layer"]}..{self.end_layer - 1}, grid '
+            f'{self.grid.nx} x {self.grid.ny} voxels of {self.grid.voxel_size} mm, jobs in '
+            f'{self.job_dir}')
+        self.write_next('first layer: nominal power')
+
+    # ------------------------------------------------------------------ tables
+
+    def check_table(self, msg: PowerTable) -> Optional[np.ndarray]:
+        """Return the safe powers of a table, or None (with a log line) if it is unusable."""
+        v = self.values
+        log = self.get_logger()
+        if msg.layer != self.next_layer:
+            kind = 'stale' if msg.layer < self.next_layer else 'early'
+            log.warning(f'power table for layer {msg.layer} ignored ({kind}): the next job is '
+                        f'layer {self.next_layer}')
+            return None
+        grid = grid_from_msg(msg.grid)
+        if not grid.same_as(self.grid):
+            log.error(f'power table for layer {msg.layer} rejected: grid {grid} is not the '
+                      f'plan grid {self.grid}')
+            return None
+        power = float32_field(msg.power)
+        if power.size != self.grid.num_voxels:
+            log.error(f'power table for layer {msg.layer} rejected: {power.size} powers for '
+                      f'{self.grid.num_voxels} voxels')
+            return None
+        nominal = np.isnan(power)
+        power = np.where(nominal, v['nominal_power'], power)
+        bad = ~np.isfinite(power) | (power < v['min_power']) | (power > v['max_power'])
+        if bad.any():
+            log.warning(f'power table for layer {msg.layer}: {int(bad.sum())} powers that are '
+                        f'inf, negative or outside [{v["min_power"]}, {v["max_power"]}] W '
+                        'replaced by the last good powers')
+            power = np.where(bad, self.last_good, power)
+        step = np.clip(power - self.last_good, -v['max_change'], v['max_change'])
+        limited = np.abs(step) < np.abs(power - self.last_good)
+        if limited.any():
+            log.warning(f'power table for layer {msg.layer}: {int(limited.sum())} changes '
+                        f'limited to {v["max_change"]} W')
+        return np.clip(self.last_good + step, v['min_power'], v['max_power'])
+
+    def on_table(self, msg: PowerTable) -> None:
+        """Write the next job from a received power table."""
+        if self.next_layer >= self.end_layer:
+            return
+        power = self.check_table(msg)
+        if power is None:
+            return
+        self.last_good = power
+        self.write_next(f'table for layer {msg.layer}')
+
+    def on_done(self, msg: LayerDone) -> None:
+        """Start the wait for the next table once a layer has been run."""
+        timeout = self.values['table_timeout']
+        if msg.layer + 1 != self.next_layer or timeout <= 0 or self.next_layer >= self.end_layer:
+            return
+        if self._timer is not None:
+            self._timer.cancel()
+        self._timer = self.create_timer(timeout, self.on_timeout)
+
+    def on_timeout(self) -> None:
+        """Write the next job with the last good powers: its table is late."""
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
+        if self.next_layer < self.end_layer:
+            self.write_next(f'no table within {self.values["table_timeout"]} s: last good '
+                            'powers')
+
+    # ------------------------------------------------------------------ jobs
+
+    def plan(self, layer: int):
+        """Return the plan of ``layer`` (planned ahead after the previous job)."""
+        if self._plan is not None and self._plan.layer == layer:
+            return self._plan
+        return plan_layer(self.part, layer, self.scan, self.grid)
+
+    def write_next(self, why: str) -> None:
+        """Write and publish the job of ``next_layer``."""
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
+        v = self.values
+        layer = self.next_layer
+        plan = self.plan(layer)
+        job = jobfile.build_job(plan, self.last_good, lookup=v['lookup'],
+                                nominal_power=v['nominal_power'], min_power=v['min_power'],
+                                max_power=v['max_power'],
+                                power_resolution=v['power_resolution'])
+        xml = self.job_dir / f'scan_{layer}.xml'
+        sha = jobfile.save_job(job, xml)
+        rtc5.write_rtc5(job, self.job_dir / f'scan_{layer}.rtc5')
+        msg = LayerJob(layer=layer, job_path=str(xml), sha256=sha,
+                       num_samples=plan.num_samples, sample_rate=float(v['sample_rate']),
+                       grid=grid_to_msg(self.grid))
+        msg.header.stamp = self.get_clock().now().to_msg()
+        msg.header.frame_id = 'build_plate'
+        self.pub.publish(msg)
+        self.get_logger().info(
+            f'layer {layer}: {xml.name} ({plan.num_samples} samples, powers '
+            f'{self.last_good.min():.1f}..{self.last_good.max():.1f} W; {why})')
+        self.next_layer += 1
+        if self.next_layer < self.end_layer:
+            self._plan = plan_layer(self.part, self.next_layer, self.scan, self.grid)
+        else:
+            self.get_logger().info(f'all {self.end_layer} layers written')
+
+
+def main(args=None) -> None:
+    """Run the node."""
+    run_node('scanner_bridge_node', ScannerBridge, args)

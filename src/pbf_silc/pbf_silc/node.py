@@ -1,0 +1,149 @@
+"""SILC node: ``/pbf/voxel_map`` of layer l in, ``/pbf/power_table`` for layer l + 1 out.
+
+The law and its safety rules are :class:`pbf_core.silc.SilcController`; this node converts
+messages and parameters and keeps the controller's state on disk. After every accepted map
+the state (table, reference, last layer) is written atomically to ``state_dir`` *before*
+the table is published; on start the node reloads it and republishes the table it holds,
+so a node killed between or during layers resumes with the same next table.
+"""
+
+import math
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+from pbf_core import metrics
+from pbf_core.silc import SilcConfig, SilcController
+from pbf_interfaces.msg import PowerTable, VoxelMap
+from pbf_tools.conversions import float32_field, grid_from_msg, power_table_msg
+from pbf_tools.noderun import run_node
+from pbf_tools.params import declare, Param
+from rclpy.node import Node
+
+from . import qos
+
+
+def _reference_check(value: str) -> Optional[str]:
+    if value == 'auto':
+        return None
+    try:
+        ref = float(value)
+    except ValueError:
+        return f"reference must be 'auto' or a number >= 0, got {value!r}"
+    if not math.isfinite(ref) or ref < 0:
+        return f"reference must be 'auto' or a number >= 0, got {value!r}"
+    return None
+
+
+PARAMS = (
+    Param('gamma', 0.2, 'learning gain gamma [W/px] of u(l+1) = u(l) + gamma (y_d - y(l))',
+          1e-6, 100.0),
+    Param('reference', 'auto', "reference y_d [px]: a number, or 'auto' for the median of "
+          'the interior voxels of the last open-loop layer', check=_reference_check,
+          read_only=True),
+    Param('start_layer', 10, 'first layer whose power table is learned (nominal before)',
+          0, 100000, read_only=True),
+    Param('nominal_power', 250.0, 'nominal laser power [W]', 0.0, 10000.0, read_only=True),
+    Param('min_power', 150.0, 'lowest power ever published [W]', 0.0, 10000.0,
+          read_only=True),
+    Param('max_power', 350.0, 'highest power ever published [W]', 0.0, 10000.0,
+          read_only=True),
+    Param('max_change', 25.0, 'largest change of a voxel power from one layer to the next [W]',
+          1e-6, 10000.0),
+    Param('lowpass_sigma', 0.0, 'Gaussian low-pass of the update [voxels] (0 = off)',
+          0.0, 100.0),
+    Param('interior_depth', 3, "edge distance of the interior voxels used by 'auto' [voxels]",
+          0, 1000, read_only=True),
+    Param('state_dir', 'silc_state', 'folder of the saved controller state (resumed on start)',
+          read_only=True),
+    Param('output_dir', '', "folder for power_<layer>.npz of every published table ('' = none)",
+          read_only=True),
+)
+
+
+class SilcNode(Node):
+    """Spatial iterative learning control of the per-voxel power table."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__('silc', **kwargs)
+        self.values = declare(self, PARAMS)
+        v = self.values
+        self.config = SilcConfig(
+            gamma=v['gamma'], reference=v['reference'], start_layer=v['start_layer'],
+            nominal_power=v['nominal_power'], min_power=v['min_power'],
+            max_power=v['max_power'], max_change=v['max_change'],
+            lowpass_sigma=v['lowpass_sigma'], interior_depth=v['interior_depth'])
+        self.state_dir = Path(v['state_dir']).expanduser()
+        self.state_dir.mkdir(parents=True, exist_ok=True)
+        self.output_dir = Path(v['output_dir']).expanduser() if v['output_dir'] else None
+        if self.output_dir is not None:
+            self.output_dir.mkdir(parents=True, exist_ok=True)
+        self.controller = SilcController.resume(self.state_dir, self.config)
+        self.pub = self.create_publisher(PowerTable, 'pbf/power_table', qos.LATCHED)
+        self.sub = self.create_subscription(VoxelMap, 'pbf/voxel_map', self.on_map,
+                                            qos.LATCHED_SUB)
+        st = self.controller.state
+        if st.grid is not None and st.last_layer is not None and st.last_layer >= 0:
+            self.get_logger().info(
+                f'resumed from {self.state_dir}: last map layer {st.last_layer}, '
+                f'republishing the table for layer {st.table_layer}')
+            self.publish(self.controller.table())
+        else:
+            self.get_logger().info(f'fresh controller (state in {self.state_dir})')
+
+    def _tunable_config(self) -> SilcConfig:
+        """Return the config with the live values of the tunable parameters."""
+        v = self.values
+        if (v['gamma'], v['max_change'], v['lowpass_sigma']) != (
+                self.config.gamma, self.config.max_change, self.config.lowpass_sigma):
+            d = self.config.to_dict()
+            d.update(gamma=v['gamma'], max_change=v['max_change'],
+                     lowpass_sigma=v['lowpass_sigma'])
+            self.config = SilcConfig.from_dict(d)
+            self.controller.config = self.config
+        return self.config
+
+    def on_map(self, msg: VoxelMap) -> None:
+        """Learn the next table from one layer's voxel map."""
+        self._tunable_config()
+        grid = grid_from_msg(msg.grid)
+        values = float32_field(msg.values)
+        counts = np.frombuffer(msg.counts, dtype=np.uint32) if len(msg.counts) else None
+        if counts is not None and counts.size != values.size:
+            self.get_logger().error(
+                f'voxel map of layer {msg.layer} rejected: {values.size} values but '
+                f'{counts.size} counts')
+            return
+        part = counts > 0 if counts is not None else None
+        update = self.controller.update(int(msg.layer), values, grid, part)
+        if not update.accepted:
+            self.get_logger().warning(f'voxel map of layer {msg.layer} rejected: '
+                                      f'{update.reason}')
+            return
+        self.controller.save(self.state_dir)
+        table = update.table
+        if self.output_dir is not None:
+            metrics.save_power_npz(
+                metrics.power_npz_path(self.output_dir, table.layer), table.power, table.layer,
+                table.grid, table.nominal_power, table.min_power, table.max_power,
+                reference=update.reference)
+        self.publish(table)
+        ref = 'unknown' if update.reference is None else f'{update.reference:.2f}'
+        self.get_logger().info(
+            f'layer {msg.layer}: {update.num_measured} voxels, y_d {ref}, '
+            f'rms error {update.error_rms:.2f}, max change {update.max_abs_change:.2f} W, '
+            f"{'control' if update.controlled else 'open loop'} -> table for layer "
+            f'{table.layer}' + (f' ({update.note})' if update.note else ''))
+
+    def publish(self, table) -> None:
+        """Publish a core power table."""
+        if table.grid is None:
+            return
+        self.pub.publish(power_table_msg(
+            table.layer, table.grid, table.message_power(), table.nominal_power,
+            table.min_power, table.max_power, stamp=self.get_clock().now().to_msg()))
+
+
+def main(args=None) -> None:
+    """Run the node."""
+    run_node('silc_node', SilcNode, args)

@@ -1,0 +1,58 @@
+"""The ``pbf`` command: plan, job inspect, analyze, demo, report, replay.
+
+Every subcommand exits non-zero with a one-line reason on bad arguments or files; none
+prints a traceback for a user error.
+"""
+
+import argparse
+import sys
+from typing import List, Optional
+
+
+def _parser() -> argparse.ArgumentParser:
+    from . import demo, planning, replay
+    parser = argparse.ArgumentParser(
+        prog='pbf', description='PBF layer-to-layer spatial control: plan layers, inspect '
+        'job files, check controllability, run the closed-loop demo, report, replay bags.')
+    sub = parser.add_subparsers(dest='command', metavar='COMMAND')
+    sub.required = True
+    planning.add_plan_parser(sub)
+    planning.add_job_parser(sub)
+    planning.add_analyze_parser(sub)
+    p = sub.add_parser('demo', help='closed loop on the simulated plant (every node a process)')
+    demo.add_arguments(p)
+    p.set_defaults(func=demo.main)
+    p = sub.add_parser('report', help='render the report of a run directory')
+    p.add_argument('run_dir')
+    p.add_argument('--compare', help='another run directory (e.g. the open-loop run)')
+    p.add_argument('--layers', help='comma-separated layers for the voxel-map figures')
+    p.set_defaults(func=_report)
+    p = sub.add_parser('replay', help='replay a recorded bag into fresh voxelizer and SILC')
+    replay.add_arguments(p)
+    p.set_defaults(func=replay.main)
+    return parser
+
+
+def _report(args: argparse.Namespace) -> int:
+    from . import report
+    argv = [args.run_dir]
+    if args.compare:
+        argv += ['--compare', args.compare]
+    if args.layers:
+        argv += ['--layers', args.layers]
+    return report.main(argv)
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    """Run the ``pbf`` command line."""
+    parser = _parser()
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print('pbf: interrupted', file=sys.stderr)
+        return 130
+
+
+if __name__ == '__main__':
+    sys.exit(main())

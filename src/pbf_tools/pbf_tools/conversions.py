@@ -1,0 +1,101 @@
+"""Conversions between pbf_interfaces messages and pbf_core / numpy objects.
+
+The nodes share these, as nodes share ``sensor_msgs_py``. Arrays go through ``array.array``
+and byte buffers, never element by element: a 20,000-element ``float32[]`` converts in
+microseconds.
+"""
+
+import array
+from typing import Optional
+
+import numpy as np
+from pbf_core.grid import VoxelGrid
+from pbf_interfaces.msg import MeltPoolFrame, PowerTable, VoxelMap
+from pbf_interfaces.msg import VoxelGrid as VoxelGridMsg
+from sensor_msgs.msg import Image
+
+
+def grid_to_msg(grid: VoxelGrid) -> VoxelGridMsg:
+    """Return the message of a core voxel grid."""
+    return VoxelGridMsg(origin_x=float(grid.origin_x), origin_y=float(grid.origin_y),
+                        voxel_size=float(grid.voxel_size), nx=int(grid.nx), ny=int(grid.ny))
+
+
+def grid_from_msg(msg: VoxelGridMsg) -> VoxelGrid:
+    """Return the core voxel grid of a message (float32 fields rounded back to 1e-6 mm)."""
+    return VoxelGrid(origin_x=round(float(msg.origin_x), 6),
+                     origin_y=round(float(msg.origin_y), 6),
+                     voxel_size=round(float(msg.voxel_size), 6), nx=int(msg.nx), ny=int(msg.ny))
+
+
+def to_float32_array(values: np.ndarray) -> array.array:
+    """Return ``values`` as an ``array.array('f')`` for a ``float32[]`` field."""
+    out = array.array('f')
+    out.frombytes(np.ascontiguousarray(values, dtype=np.float32).tobytes())
+    return out
+
+
+def to_uint32_array(values: np.ndarray) -> array.array:
+    """Return ``values`` as an ``array.array('I')`` for a ``uint32[]`` field."""
+    out = array.array('I')
+    out.frombytes(np.ascontiguousarray(values, dtype=np.uint32).tobytes())
+    return out
+
+
+def float32_field(values) -> np.ndarray:
+    """Return a ``float32[]`` field as a float64 numpy array."""
+    if isinstance(values, array.array) and values.typecode == 'f':
+        return np.frombuffer(values, dtype=np.float32).astype(np.float64)
+    return np.asarray(values, dtype=np.float64)
+
+
+def voxel_map_msg(layer: int, grid: VoxelGrid, values: np.ndarray, counts: np.ndarray,
+                  samples_received: int, samples_expected: int, feature: str = 'area',
+                  unit: str = 'px', stamp=None) -> VoxelMap:
+    """Build a VoxelMap message."""
+    msg = VoxelMap(layer=int(layer), feature=feature, unit=unit, grid=grid_to_msg(grid),
+                   samples_received=int(samples_received),
+                   samples_expected=int(samples_expected))
+    msg.values = to_float32_array(values)
+    msg.counts = to_uint32_array(counts)
+    if stamp is not None:
+        msg.header.stamp = stamp
+    return msg
+
+
+def power_table_msg(layer: int, grid: VoxelGrid, power: np.ndarray, nominal_power: float,
+                    min_power: float, max_power: float, stamp=None) -> PowerTable:
+    """Build a PowerTable message."""
+    msg = PowerTable(layer=int(layer), grid=grid_to_msg(grid),
+                     nominal_power=float(nominal_power), min_power=float(min_power),
+                     max_power=float(max_power))
+    msg.power = to_float32_array(power)
+    if stamp is not None:
+        msg.header.stamp = stamp
+    return msg
+
+
+def frame_msg(layer: int, sample: int, image: np.ndarray, x: float = float('nan'),
+              y: float = float('nan'), power: float = float('nan'), stamp=None,
+              frame_id: str = 'melt_pool_camera') -> MeltPoolFrame:
+    """Build a MeltPoolFrame from a 2-D uint8 image (mono8)."""
+    img = Image(height=int(image.shape[0]), width=int(image.shape[1]), encoding='mono8',
+                is_bigendian=0, step=int(image.shape[1]))
+    img.data = np.ascontiguousarray(image, dtype=np.uint8).tobytes()
+    msg = MeltPoolFrame(layer=int(layer), sample=int(sample), image=img, x=float(x),
+                        y=float(y), power=float(power))
+    msg.header.frame_id = frame_id
+    img.header.frame_id = frame_id
+    if stamp is not None:
+        msg.header.stamp = stamp
+        img.header.stamp = stamp
+    return msg
+
+
+def frame_image(msg: MeltPoolFrame) -> Optional[np.ndarray]:
+    """Return the mono8 image of a frame as a (height, width) uint8 view, or None if malformed."""
+    img = msg.image
+    data = np.frombuffer(img.data, dtype=np.uint8)
+    if img.encoding != 'mono8' or img.step != img.width or data.size != img.height * img.width:
+        return None
+    return data.reshape(img.height, img.width)

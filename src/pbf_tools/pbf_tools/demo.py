@@ -1,0 +1,424 @@
+"""``pbf demo``: the closed loop on the simulated plant, every node its own process.
+
+The demo writes a run directory, starts ``ros2 bag record`` and the SILC, voxelizer, sim
+plant and scanner bridge nodes with ``ros2 run`` and a parameter file each, on a ROS domain
+of its own, shows progress layer by layer, stops everything at the end (or on Ctrl-C, or
+when a node dies, with that node's log tail), and writes ``summary.json`` and the report.
+Its last line of output is the run directory.
+
+Run directory::
+
+    params.yaml        everything needed to rerun (``pbf demo --params RUN/params.yaml``)
+    config/<node>.yaml the ROS parameter file each node was started with
+    jobs/              scan_<layer>.xml and scan_<layer>.rtc5 written by the bridge
+    layers/            layer_<l>.npz (voxelizer) and power_<l>.npz (SILC)
+    silc_state/        the SILC node's saved state
+    bag/               rosbag2 bag, MCAP storage, of the five /pbf topics
+    logs/<node>.log    each process's output
+    report/index.html  the figures;  summary.json  per-layer metrics
+"""
+
+import argparse
+import copy
+import datetime
+import math
+import os
+from pathlib import Path
+import signal
+import sys
+import time
+from typing import Any, Dict, List, Optional, Sequence
+
+import numpy as np
+import yaml
+
+from .procs import allocate_domain, ProcessGroup, tail
+
+TOPICS = ('/pbf/job', '/pbf/melt_pool', '/pbf/layer_done', '/pbf/voxel_map',
+          '/pbf/power_table')
+
+NODES = (
+    # (name, package, executable, params-table module)
+    ('silc', 'pbf_silc', 'silc_node', 'pbf_silc.node'),
+    ('voxelizer', 'pbf_voxelizer', 'voxelizer_node', 'pbf_voxelizer.node'),
+    ('sim_plant', 'pbf_sim_plant', 'sim_plant_node', 'pbf_sim_plant.node'),
+    ('scanner_bridge', 'pbf_scanner_bridge', 'scanner_bridge_node', 'pbf_scanner_bridge.node'),
+)
+
+DEFAULTS: Dict[str, Dict[str, Any]] = {
+    'run': {
+        'part': 'prism',
+        'layers': 30,
+        'control_start': 10,
+        'open_loop': False,
+        'layer_timeout': 600.0,
+    },
+    # Values every node that declares them receives.
+    'common': {
+        'layer_thickness': 0.04,
+        'nominal_power': 250.0,
+        'min_power': 150.0,
+        'max_power': 350.0,
+        'max_change': 25.0,
+        'sample_rate': 2000.0,
+        'speed': 800.0,
+        'hatch_spacing': 0.1,
+        'voxel_size': 0.5,
+    },
+    'scanner_bridge': {},
+    'sim_plant': {},
+    'voxelizer': {},
+    'silc': {'gamma': 0.2, 'reference': 'auto'},
+}
+
+PART_DEFAULTS: Dict[str, Dict[str, Dict[str, Any]]] = {
+    'prism': {},
+    # The paper's second experiment: 4 mm high (100 layers of 40 um), gamma 0.25.
+    'half_ellipsoid': {'run': {'layers': 100}, 'silc': {'gamma': 0.25}},
+}
+
+
+class DemoError(RuntimeError):
+    """A demo that cannot run or did not finish; the message is one line for the user."""
+
+
+def merge(base: Dict[str, Any], over: Dict[str, Any]) -> Dict[str, Any]:
+    """Return ``base`` updated section by section with ``over`` (neither is changed)."""
+    out = copy.deepcopy(base)
+    for section, values in (over or {}).items():
+        if isinstance(values, dict) and isinstance(out.get(section), dict):
+            out[section].update(values)
+        else:
+            out[section] = copy.deepcopy(values)
+    return out
+
+
+def build_params(args: argparse.Namespace) -> Dict[str, Any]:
+    """Return the run's parameters: defaults, part defaults, ``--params`` file, options."""
+    user: Dict[str, Any] = {}
+    if args.params:
+        path = Path(args.params)
+        try:
+            user = yaml.safe_load(path.read_text()) or {}
+        except (OSError, yaml.YAMLError) as exc:
+            raise DemoError(f'cannot read --params {path}: {exc}') from None
+        if not isinstance(user, dict):
+            raise DemoError(f'--params {path} must hold a mapping of sections')
+        unknown = set(user) - set(DEFAULTS)
+        if unknown:
+            raise DemoError(f'--params {path}: unknown sections {sorted(unknown)}; valid: '
+                            f'{sorted(DEFAULTS)}')
+    part = args.part or (user.get('run') or {}).get('part') or DEFAULTS['run']['part']
+    key = part if part in PART_DEFAULTS else 'stl'
+    params = merge(merge(DEFAULTS, PART_DEFAULTS.get(key, {})), user)
+    run = params['run']
+    run['part'] = part
+    if args.layers is not None:
+        run['layers'] = args.layers
+    if args.control_start is not None:
+        run['control_start'] = args.control_start
+    if args.open_loop:
+        run['open_loop'] = True
+    if key == 'stl' and not Path(part).is_file():
+        raise DemoError(f'--part must be prism, half_ellipsoid or an STL file, got {part!r}')
+    if not (isinstance(run['layers'], int) and run['layers'] >= 1):
+        raise DemoError(f"--layers must be an integer >= 1, got {run['layers']!r}")
+    if not (isinstance(run['control_start'], int) and run['control_start'] >= 0):
+        raise DemoError(f"--control-start must be an integer >= 0, got {run['control_start']!r}")
+    return params
+
+
+def node_parameters(params: Dict[str, Any], name: str, run_dir: Path) -> Dict[str, Any]:
+    """Return the ROS parameters of node ``name`` for this run."""
+    run = params['run']
+    values = dict(params['common'])
+    values['part'] = run['part']
+    values['num_layers'] = run['layers']
+    if name == 'silc':
+        values.update(start_layer=(run['layers'] + 1 if run['open_loop']
+                                   else run['control_start']),
+                      state_dir=str(run_dir / 'silc_state'),
+                      output_dir=str(run_dir / 'layers'))
+    elif name == 'voxelizer':
+        values.update(output_dir=str(run_dir / 'layers'))
+    elif name == 'scanner_bridge':
+        values.update(job_dir=str(run_dir / 'jobs'))
+    elif name == 'sim_plant':
+        values.update(realtime=False, wait_for_subscribers=2)
+    values.update(params.get(name) or {})
+    return values
+
+
+def declared_names(module: str) -> List[str]:
+    """Return the parameter names a node module declares (its ``PARAMS`` table)."""
+    mod = __import__(module, fromlist=['PARAMS'])
+    return [p.name for p in mod.PARAMS]
+
+
+def write_node_config(path: Path, node_name: str, values: Dict[str, Any],
+                      names: Sequence[str]) -> None:
+    """Write a ROS 2 parameter file holding the values the node declares."""
+    ros_params = {k: values[k] for k in names if k in values}
+    path.write_text(yaml.safe_dump({node_name: {'ros__parameters': ros_params}},
+                                   sort_keys=True))
+
+
+class Monitor:
+    """The demo's own node: watches maps and tables, and the graph."""
+
+    def __init__(self, domain_id: int, layers_dir: Path) -> None:
+        import rclpy
+        from pbf_interfaces.msg import LayerDone, PowerTable, VoxelMap
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.signals import SignalHandlerOptions
+
+        from .qos import LATCHED_QOS
+        self.rclpy = rclpy
+        self.context = Context()
+        rclpy.init(context=self.context, domain_id=domain_id,
+                   signal_handler_options=SignalHandlerOptions.NO)
+        self.node = rclpy.create_node('pbf_demo_monitor', context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.layers_dir = layers_dir
+        self.maps: Dict[int, Any] = {}
+        self.tables: Dict[int, Any] = {}
+        self.done: Dict[int, Any] = {}
+        self.new_maps: List[int] = []
+        qos = LATCHED_QOS
+        self.node.create_subscription(VoxelMap, '/pbf/voxel_map', self._on_map, qos)
+        self.node.create_subscription(PowerTable, '/pbf/power_table', self._on_table, qos)
+        self.node.create_subscription(LayerDone, '/pbf/layer_done', self._on_done, qos)
+
+    def _on_map(self, msg) -> None:
+        if msg.layer not in self.maps:
+            self.new_maps.append(msg.layer)
+        self.maps[msg.layer] = msg
+
+    def _on_table(self, msg) -> None:
+        self.tables[msg.layer] = msg
+
+    def _on_done(self, msg) -> None:
+        self.done[msg.layer] = msg
+
+    def spin(self, timeout: float) -> None:
+        """Handle what arrived, waiting at most ``timeout`` s for the first callback."""
+        self.executor.spin_once(timeout_sec=timeout)
+
+    def subscribers(self, topic: str) -> int:
+        """Return the number of subscriptions to ``topic`` in the graph."""
+        return self.node.count_subscribers(topic)
+
+    def close(self) -> None:
+        """Destroy the node and shut its context down."""
+        self.executor.shutdown()
+        self.node.destroy_node()
+        self.context.try_shutdown()
+
+
+def region_errors(msg, reference: Optional[float]) -> Dict[str, float]:
+    """Return the edge and interior mean melt-pool size of a map and their relative errors."""
+    from pbf_core import regions
+    values = np.frombuffer(msg.values, dtype=np.float32).astype(float)
+    counts = np.frombuffer(msg.counts, dtype=np.uint32)
+    shape = (int(msg.grid.ny), int(msg.grid.nx))
+    part = (counts > 0) & np.isfinite(values)
+    edge = regions.edge_mask(part, shape).ravel() & part
+    inner = regions.interior_mask(part, shape=shape).ravel() & part
+    out = {'edge': float(np.mean(values[edge])) if edge.any() else math.nan,
+           'interior': float(np.mean(values[inner])) if inner.any() else math.nan}
+    if reference:
+        out['edge_err'] = (out['edge'] - reference) / reference
+        out['interior_err'] = (out['interior'] - reference) / reference
+    return out
+
+
+def latest_reference(layers_dir: Path) -> Optional[float]:
+    """Return y_d from the newest power table file the SILC node wrote, if known."""
+    from pbf_core import metrics
+    files = metrics.list_power_npz(layers_dir)
+    if not files:
+        return None
+    ref = metrics.load_power_npz(files[-1][1]).reference
+    return None if ref is None or not math.isfinite(ref) else float(ref)
+
+
+def _fmt_time(seconds: float) -> str:
+    seconds = max(0, int(round(seconds)))
+    return f'{seconds // 60}:{seconds % 60:02d}'
+
+
+def run_demo(params: Dict[str, Any], run_dir: Path, out=sys.stdout) -> int:
+    """Run the demo of ``params`` into ``run_dir``; return the exit code."""
+    run = params['run']
+    num_layers = int(run['layers'])
+    for sub in ('config', 'jobs', 'layers', 'silc_state', 'logs'):
+        (run_dir / sub).mkdir(parents=True, exist_ok=True)
+    bag_dir = run_dir / 'bag'
+    if bag_dir.exists():
+        raise DemoError(f'{bag_dir} exists already: choose a new --out directory')
+    (run_dir / 'params.yaml').write_text(yaml.safe_dump(params, sort_keys=False))
+
+    commands = []
+    for name, pkg, exe, module in NODES:
+        values = node_parameters(params, name, run_dir)
+        cfg = run_dir / 'config' / f'{name}.yaml'
+        write_node_config(cfg, name, values, declared_names(module))
+        commands.append((name, ['ros2', 'run', pkg, exe, '--ros-args', '-r', f'__node:={name}',
+                                '--params-file', str(cfg)]))
+
+    domain = allocate_domain()
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain.domain_id),
+               ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', PYTHONUNBUFFERED='1')
+    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    group = ProcessGroup(run_dir / 'logs', env)
+    interrupted = {'flag': False}
+
+    def on_signal(signum, frame):
+        interrupted['flag'] = True
+
+    old_int = signal.signal(signal.SIGINT, on_signal)
+    old_term = signal.signal(signal.SIGTERM, on_signal)
+    monitor = None
+    t0 = time.monotonic()
+    status = 0
+    try:
+        print(f'pbf demo: {run["part"]}, {num_layers} layers, '
+              + ('open loop' if run['open_loop'] else f'SILC from layer {run["control_start"]}')
+              + f', ROS domain {domain.domain_id}, run directory {run_dir}', file=out)
+        monitor = Monitor(domain.domain_id, run_dir / 'layers')
+        group.start('recorder', ['ros2', 'bag', 'record', '-o', str(bag_dir)] + list(TOPICS))
+        need = dict.fromkeys(TOPICS, 1)
+        wait_graph(monitor, group, need, 60.0, interrupted)
+        for name, cmd in commands:
+            group.start(name, cmd)
+            if name == 'silc':
+                need['/pbf/voxel_map'] = 3       # recorder, monitor, SILC
+            elif name == 'voxelizer':
+                need['/pbf/melt_pool'] = 2       # recorder, voxelizer
+            elif name == 'sim_plant':
+                need['/pbf/job'] = 3             # recorder, voxelizer, plant
+            if name != 'scanner_bridge':
+                wait_graph(monitor, group, need, 60.0, interrupted)
+        status = follow(monitor, group, num_layers, float(run['layer_timeout']), t0,
+                        interrupted, out)
+    except DemoError as exc:
+        print(f'pbf demo: {exc}', file=sys.stderr)
+        status = 1
+    finally:
+        codes = group.stop_all()
+        if monitor is not None:
+            monitor.close()
+        domain.release()
+        signal.signal(signal.SIGINT, old_int)
+        signal.signal(signal.SIGTERM, old_term)
+    if codes.get('recorder') not in (0, None):
+        print(f"pbf demo: the recorder exited with {codes['recorder']}:\n"
+              f"{tail(group.log_dir / 'recorder.log')}", file=sys.stderr)
+    finish_run(run_dir, out)
+    print(f'pbf demo: {"finished" if status == 0 else "stopped"} after '
+          f'{_fmt_time(time.monotonic() - t0)}', file=out)
+    print(str(run_dir), file=out)
+    return status
+
+
+def wait_graph(monitor: Monitor, group: ProcessGroup, need: Dict[str, int], timeout: float,
+               interrupted: Dict[str, bool]) -> None:
+    """Spin until every topic in ``need`` has that many subscriptions (bounded)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        missing = {t: n for t, n in need.items() if monitor.subscribers(t) < n}
+        if not missing:
+            return
+        check_alive(group)
+        if interrupted['flag']:
+            raise DemoError('interrupted')
+        if time.monotonic() > deadline:
+            raise DemoError(f'nodes did not subscribe within {timeout:.0f} s: {missing}')
+        monitor.spin(0.1)
+
+
+def check_alive(group: ProcessGroup) -> None:
+    """Raise DemoError with the log tail of a process that died."""
+    dead = group.dead()
+    if dead is not None:
+        raise DemoError(f'{dead.name} exited with code {dead.popen.returncode}; '
+                        f'last lines of {dead.log_path}:\n{tail(dead.log_path)}')
+
+
+def follow(monitor: Monitor, group: ProcessGroup, num_layers: int, layer_timeout: float,
+           t0: float, interrupted: Dict[str, bool], out) -> int:
+    """Follow the build until the table for ``num_layers`` is out; print progress."""
+    last_event = time.monotonic()
+    reference = None
+    while True:
+        monitor.spin(0.2)
+        check_alive(group)
+        if interrupted['flag']:
+            print('pbf demo: interrupted, stopping every process', file=out)
+            return 130
+        while monitor.new_maps:
+            layer = monitor.new_maps.pop(0)
+            last_event = time.monotonic()
+            reference = latest_reference(monitor.layers_dir) or reference
+            r = region_errors(monitor.maps[layer], reference)
+            elapsed = time.monotonic() - t0
+            done = layer + 1
+            eta = elapsed / done * (num_layers - done)
+            if reference:
+                errs = (f'edge err {100 * r["edge_err"]:+.1f} %, interior err '
+                        f'{100 * r["interior_err"]:+.1f} % (y_d {reference:.1f} px)')
+            else:
+                errs = f'edge {r["edge"]:.1f} px, interior {r["interior"]:.1f} px'
+            print(f'layer {done} of {num_layers} | elapsed {_fmt_time(elapsed)} | '
+                  f'eta {_fmt_time(eta)} | {errs}', file=out, flush=True)
+        if (num_layers - 1) in monitor.maps and num_layers in monitor.tables:
+            return 0
+        if time.monotonic() - last_event > layer_timeout:
+            raise DemoError(f'no voxel map for {layer_timeout:.0f} s; see the logs in '
+                            f'{group.log_dir}')
+
+
+def finish_run(run_dir: Path, out) -> None:
+    """Write summary.json and the report of whatever layers the run completed."""
+    from pbf_core import voxelize
+    if not voxelize.list_layer_npz(run_dir / 'layers'):
+        print('pbf demo: no layer finished, no report', file=out)
+        return
+    try:
+        from pbf_core import metrics
+
+        from . import report
+        metrics.write_summary(run_dir)
+        index = report.render_report(run_dir)
+        print(f'pbf demo: report {index}', file=out)
+    except Exception as exc:  # noqa: B902 - a failed report must not hide the run
+        print(f'pbf demo: the report failed: {exc}', file=sys.stderr)
+
+
+def default_run_dir(part: str) -> Path:
+    """Return ``runs/<part>-<timestamp>`` under the current directory."""
+    stamp = datetime.datetime.now().strftime('%Y%m%d-%H%M%S')
+    return Path('runs') / f'{Path(part).stem}-{stamp}'
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the ``pbf demo`` options to ``parser``."""
+    parser.add_argument('--part', help='prism (default), half_ellipsoid or an STL file')
+    parser.add_argument('--layers', type=int, help='layers to build (prism: 30)')
+    parser.add_argument('--control-start', type=int, help='first controlled layer (10)')
+    parser.add_argument('--open-loop', action='store_true', help='nominal power throughout')
+    parser.add_argument('--params', help='YAML of parameter sections (e.g. a params.yaml)')
+    parser.add_argument('--out', help='run directory (default runs/<part>-<time>)')
+
+
+def main(args: argparse.Namespace) -> int:
+    """Entry of ``pbf demo``."""
+    try:
+        params = build_params(args)
+        run_dir = Path(args.out) if args.out else default_run_dir(params['run']['part'])
+        return run_demo(params, run_dir.resolve())
+    except DemoError as exc:
+        print(f'pbf demo: {exc}', file=sys.stderr)
+        return 2

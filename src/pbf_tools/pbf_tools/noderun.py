@@ -1,0 +1,47 @@
+"""The ``main()`` of every node of the workspace (the Jazzy demo_nodes_py pattern)."""
+
+import sys
+from typing import Callable, List, Optional
+
+import rclpy
+from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+
+
+def run_node(name: str, make_node: Callable[[], Node], args: Optional[List[str]] = None,
+             executor: Optional[Callable[[], Executor]] = None) -> None:
+    """Init rclpy, build the node, spin it until Ctrl-C or shutdown, then clean up.
+
+    A ``ValueError`` raised while building the node (a refused parameter, an unreadable
+    file) ends the process with a one-line message and exit code 2, not a traceback.
+
+    Parameters
+    ----------
+    name : str
+        Executable name used in messages.
+    make_node : callable
+        Builds the node (after ``rclpy.init``).
+    args : list of str, optional
+        Command-line arguments (``--ros-args ...``).
+    executor : callable, optional
+        Builds the executor (default ``SingleThreadedExecutor``).
+    """
+    rclpy.init(args=args)
+    node = None
+    code = 0
+    try:
+        node = make_node()
+        ex = (executor or SingleThreadedExecutor)()
+        ex.add_node(node)
+        ex.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except ValueError as exc:
+        print(f'{name}: {exc}', file=sys.stderr)
+        code = 2
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    if code:
+        raise SystemExit(code)

@@ -1,0 +1,151 @@
+"""Start, watch and stop the node processes of a run (launch is not available here).
+
+Each node runs as its own process started with ``ros2 run`` in a session of its own, with its
+output in a log file. :class:`ProcessGroup` stops them in reverse start order with SIGINT,
+then SIGTERM, then SIGKILL after bounded waits, so that nothing is left behind; it also
+tells which process died and shows the tail of its log. :func:`allocate_domain` picks a ROS
+domain id no other run on this machine holds, so that two runs never cross-talk.
+"""
+
+from dataclasses import dataclass, field
+import fcntl
+import os
+from pathlib import Path
+import signal
+import subprocess
+import tempfile
+from typing import Dict, IO, List, Optional, Sequence
+
+DOMAIN_RANGE = range(110, 200)
+"""ROS domain ids handed out to runs (kept clear of the default 0 and of small ids)."""
+
+
+class DomainLock:
+    """An exclusive hold on a ROS domain id for this process (an flock'ed file)."""
+
+    def __init__(self, domain_id: int, handle: IO) -> None:
+        self.domain_id = domain_id
+        self._handle = handle
+
+    def release(self) -> None:
+        """Give the domain id back."""
+        if self._handle is not None:
+            fcntl.flock(self._handle, fcntl.LOCK_UN)
+            self._handle.close()
+            self._handle = None
+
+
+def allocate_domain(lock_dir: Optional[Path] = None,
+                    candidates: Sequence[int] = DOMAIN_RANGE) -> DomainLock:
+    """Return a lock on the first free ROS domain id of ``candidates``.
+
+    Raises
+    ------
+    RuntimeError
+        When every candidate is held by another run.
+    """
+    lock_dir = Path(lock_dir or Path(tempfile.gettempdir()) / 'pbf_domains')
+    lock_dir.mkdir(parents=True, exist_ok=True)
+    for domain_id in candidates:
+        handle = open(lock_dir / f'domain_{domain_id}.lock', 'w')
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            handle.close()
+            continue
+        return DomainLock(domain_id, handle)
+    raise RuntimeError(f'no free ROS domain id in {candidates[0]}..{candidates[-1]}')
+
+
+@dataclass
+class Managed:
+    """One managed process."""
+
+    name: str
+    cmd: List[str]
+    log_path: Path
+    popen: subprocess.Popen
+    log: IO = field(repr=False)
+    expected_exit: bool = False
+
+
+def tail(path: Path, lines: int = 25) -> str:
+    """Return the last ``lines`` lines of a text file ('' if missing)."""
+    try:
+        text = path.read_text(errors='replace')
+    except OSError:
+        return ''
+    return '\n'.join(text.splitlines()[-lines:])
+
+
+class ProcessGroup:
+    """The processes of one run.
+
+    Parameters
+    ----------
+    log_dir : Path
+        Folder for ``<name>.log`` files.
+    env : dict
+        Environment of the children (e.g. with ``ROS_DOMAIN_ID`` set).
+    """
+
+    def __init__(self, log_dir: Path, env: Dict[str, str]) -> None:
+        self.log_dir = Path(log_dir)
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.env = dict(env)
+        self.procs: List[Managed] = []
+
+    def start(self, name: str, cmd: Sequence[str]) -> Managed:
+        """Start ``cmd`` as ``name`` in a session of its own, output to its log file."""
+        log_path = self.log_dir / f'{name}.log'
+        log = open(log_path, 'ab')
+        popen = subprocess.Popen(list(cmd), stdout=log, stderr=subprocess.STDOUT,
+                                 stdin=subprocess.DEVNULL, env=self.env,
+                                 start_new_session=True)
+        proc = Managed(name, list(cmd), log_path, popen, log)
+        self.procs.append(proc)
+        return proc
+
+    def dead(self) -> Optional[Managed]:
+        """Return a process that exited although it was not asked to, or None."""
+        for proc in self.procs:
+            if not proc.expected_exit and proc.popen.poll() is not None:
+                return proc
+        return None
+
+    def stop_one(self, proc: Managed, timeout: float = 10.0) -> Optional[int]:
+        """Stop one process: SIGINT, then SIGTERM, then SIGKILL; return its exit code."""
+        proc.expected_exit = True
+        for sig, wait in ((signal.SIGINT, timeout), (signal.SIGTERM, 5.0),
+                          (signal.SIGKILL, 5.0)):
+            if proc.popen.poll() is not None:
+                break
+            try:
+                os.killpg(proc.popen.pid, sig)
+            except ProcessLookupError:
+                break
+            try:
+                proc.popen.wait(wait)
+            except subprocess.TimeoutExpired:
+                continue
+        # Children of the process (same session) must not outlive it.
+        try:
+            os.killpg(proc.popen.pid, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):
+            pass
+        proc.log.close()
+        return proc.popen.poll()
+
+    def stop_all(self, timeout: float = 10.0) -> Dict[str, Optional[int]]:
+        """Stop every process in reverse start order; return their exit codes."""
+        codes = {}
+        for proc in reversed(self.procs):
+            codes[proc.name] = self.stop_one(proc, timeout)
+        return codes
+
+    def wait_exit(self, proc: Managed, timeout: float) -> Optional[int]:
+        """Wait up to ``timeout`` s for ``proc`` to exit by itself; return its code or None."""
+        try:
+            return proc.popen.wait(timeout)
+        except subprocess.TimeoutExpired:
+            return None

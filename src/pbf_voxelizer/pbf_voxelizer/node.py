@@ -1,0 +1,210 @@
+"""Voxelizer node: a layer's melt-pool frames to its voxel feature map, y_s = Q y_t.
+
+On each ``/pbf/job`` it reads the layer's job file (checking its SHA-256), samples it at the
+camera rate (:func:`pbf_core.jobfile.job_samples`) and registers the samples to the job's
+voxel grid, which gives Q. Frames on ``/pbf/melt_pool`` go to the
+:class:`pbf_core.voxelize.LayerAccumulator` of their layer, which checks them (size,
+encoding, layer, duplicates, order) and computes their features in batches. The layer ends
+when its LayerDone has arrived and every expected frame is in, or ``grace_period`` s after
+the LayerDone, whichever comes first; then the map is saved as ``layer_<l>.npz`` in
+``output_dir`` and published once on ``/pbf/voxel_map``.
+
+Frames that arrive before their job (a replay, a race between topics) are held, up to
+``max_pending`` frames; frames of a layer already published are counted as late and dropped.
+"""
+
+import hashlib
+from pathlib import Path
+from typing import Dict, List, Optional
+
+import numpy as np
+from pbf_core import jobfile, meltpool
+from pbf_core.operators import average_operator
+from pbf_core.scanpath import sample_sets_from_voxels
+from pbf_core.voxelize import LayerAccumulator, save_layer_npz
+from pbf_interfaces.msg import LayerDone, LayerJob, MeltPoolFrame, VoxelMap
+from pbf_tools.conversions import grid_from_msg, voxel_map_msg
+from pbf_tools.noderun import run_node
+from pbf_tools.params import declare, Param
+from rclpy.experimental import EventsExecutor
+from rclpy.node import Node
+
+from . import qos
+
+PARAMS = (
+    Param('output_dir', 'layers', 'folder of the layer_<l>.npz files', read_only=True),
+    Param('registration', 'sample', 'register frames by planned sample index or by their x, y',
+          choices=('sample', 'xy'), read_only=True),
+    Param('feature', 'area', 'melt-pool feature of the map', choices=tuple(meltpool.FEATURES),
+          read_only=True),
+    Param('threshold', 100, 'melt-pool intensity threshold (inclusive) [counts]', 0, 255,
+          read_only=True),
+    Param('sampling', 'carry', 'camera clock over jumps, as planned (see pbf_core.scanpath)',
+          choices=('carry', 'restart'), read_only=True),
+    Param('frame_width', 64, 'expected frame width [px]', 1, 4096, read_only=True),
+    Param('frame_height', 64, 'expected frame height [px]', 1, 4096, read_only=True),
+    Param('grace_period', 2.0, 'seconds after a LayerDone to wait for missing frames',
+          0.0, 3600.0),
+    Param('max_pending', 200000, 'frames held while their job has not arrived', 0, 10000000),
+    Param('batch_size', 256, 'frames per vectorised feature computation', 1, 65536,
+          read_only=True),
+)
+
+
+class Voxelizer(Node):
+    """Frames of a layer to its voxel feature map."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__('voxelizer', **kwargs)
+        self.values = v = declare(self, PARAMS)
+        self.output_dir = Path(v['output_dir']).expanduser()
+        self.output_dir.mkdir(parents=True, exist_ok=True)
+        self.layers: Dict[int, LayerAccumulator] = {}
+        self.jobs: Dict[int, LayerJob] = {}
+        self.done: Dict[int, LayerDone] = {}
+        self.published: set = set()
+        self.pending: Dict[int, List[MeltPoolFrame]] = {}
+        self.num_pending = 0
+        self.late = 0
+        self.timers = {}
+        self.pub = self.create_publisher(VoxelMap, 'pbf/voxel_map', qos.LATCHED)
+        self.create_subscription(LayerJob, 'pbf/job', self.on_job, qos.LATCHED_SUB)
+        self.create_subscription(MeltPoolFrame, 'pbf/melt_pool', self.on_frame, qos.FRAMES)
+        self.create_subscription(LayerDone, 'pbf/layer_done', self.on_done, qos.LATCHED_SUB)
+
+    # ------------------------------------------------------------------ jobs
+
+    def read_job(self, msg: LayerJob) -> Optional[LayerAccumulator]:
+        """Return the accumulator of a job's layer, or None (logged) for a bad job."""
+        v = self.values
+        log = self.get_logger()
+        path = Path(msg.job_path)
+        try:
+            data = path.read_bytes()
+        except OSError as exc:
+            log.error(f'job of layer {msg.layer} unreadable: {exc}')
+            return None
+        sha = hashlib.sha256(data).hexdigest()
+        if msg.sha256 and sha != msg.sha256:
+            log.error(f'job of layer {msg.layer}: SHA-256 of {path} is {sha}, the LayerJob '
+                      f'says {msg.sha256}; layer not voxelised')
+            return None
+        try:
+            job = jobfile.read_job(data, strict=False, power_range=None)
+            samples = jobfile.job_samples(job, msg.sample_rate, v['sampling'])
+        except ValueError as exc:
+            log.error(f'job of layer {msg.layer} ({path}) cannot be sampled: {exc}')
+            return None
+        if samples.num_samples != msg.num_samples:
+            log.warning(f'job of layer {msg.layer}: {samples.num_samples} samples in the file, '
+                        f'{msg.num_samples} in the LayerJob; using the file')
+        grid = grid_from_msg(msg.grid)
+        voxel = grid.voxel_of(samples.positions)
+        if np.any(voxel < 0):
+            log.error(f'job of layer {msg.layer}: {int((voxel < 0).sum())} samples outside the '
+                      'voxel grid; layer not voxelised')
+            return None
+        q = average_operator(sample_sets_from_voxels(voxel, grid.num_voxels),
+                             samples.num_samples)
+        return LayerAccumulator(
+            int(msg.layer), samples.num_samples, q, grid=grid, registration=v['registration'],
+            frame_shape=(v['frame_height'], v['frame_width']), feature=v['feature'],
+            threshold=v['threshold'], batch_size=v['batch_size'])
+
+    def on_job(self, msg: LayerJob) -> None:
+        """Prepare the layer of a job and feed it the frames that came first."""
+        layer = int(msg.layer)
+        if layer in self.published or layer in self.layers:
+            return
+        acc = self.read_job(msg)
+        if acc is None:
+            self.pending.pop(layer, None)
+            return
+        self.layers[layer] = acc
+        self.jobs[layer] = msg
+        for frame in self.pending.pop(layer, []):
+            self.num_pending -= 1
+            self.add(acc, frame)
+        self.get_logger().info(f'layer {layer}: expecting {acc.num_samples} frames')
+        self.try_finish(layer)
+
+    # ------------------------------------------------------------------ frames
+
+    @staticmethod
+    def add(acc: LayerAccumulator, msg: MeltPoolFrame) -> None:
+        """Give one frame to its layer's accumulator."""
+        img = msg.image
+        acc.add(msg.sample, img.data, msg.layer, img.width, img.height, img.encoding,
+                msg.x, msg.y, img.step)
+
+    def on_frame(self, msg: MeltPoolFrame) -> None:
+        """Route a frame to its layer."""
+        layer = msg.layer
+        acc = self.layers.get(layer)
+        if acc is not None:
+            self.add(acc, msg)
+            if acc.complete and layer in self.done:
+                self.finish(layer)
+        elif layer in self.published:
+            self.late += 1
+            self.get_logger().warning(f'late frames of layer {layer} dropped ({self.late} so '
+                                      'far)', throttle_duration_sec=5.0)
+        elif self.num_pending < self.values['max_pending']:
+            self.pending.setdefault(layer, []).append(msg)
+            self.num_pending += 1
+        else:
+            self.get_logger().error(f'frame of layer {layer} dropped: {self.num_pending} frames '
+                                    'already wait for their job', throttle_duration_sec=5.0)
+
+    def on_done(self, msg: LayerDone) -> None:
+        """Note a layer's end; finish it now or after the grace period."""
+        layer = int(msg.layer)
+        if layer in self.published or layer in self.done:
+            return
+        self.done[layer] = msg
+        self.try_finish(layer)
+
+    def try_finish(self, layer: int) -> None:
+        """Finish ``layer`` if it is complete, else arm its grace timer."""
+        acc = self.layers.get(layer)
+        if acc is None or layer not in self.done:
+            return
+        if acc.complete:
+            self.finish(layer)
+        elif layer not in self.timers:
+            self.timers[layer] = self.create_timer(self.values['grace_period'],
+                                                   lambda: self.finish(layer))
+
+    def finish(self, layer: int) -> None:
+        """Compute, save and publish the map of ``layer`` (once)."""
+        timer = self.timers.pop(layer, None)
+        if timer is not None:
+            timer.cancel()
+            self.destroy_timer(timer)
+        acc = self.layers.pop(layer, None)
+        if acc is None or layer in self.published:
+            return
+        result = acc.finish()
+        self.published.add(layer)
+        self.jobs.pop(layer, None)
+        done = self.done.pop(layer, None)
+        save_layer_npz(result, self.output_dir)
+        msg = voxel_map_msg(layer, result.grid, result.y_s, result.counts,
+                            result.samples_received, result.samples_expected, result.feature,
+                            result.unit, stamp=self.get_clock().now().to_msg())
+        msg.header.frame_id = 'build_plate'
+        self.pub.publish(msg)
+        rejected = {k: n for k, n in result.rejects.items() if n}
+        sent = '' if done is None else f', {done.samples_sent} sent'
+        text = (f'layer {layer}: map of {int((result.counts > 0).sum())} voxels from '
+                f'{result.samples_received}/{result.samples_expected} frames{sent}'
+                + (f', rejected {rejected}' if rejected else ''))
+        if result.complete and not rejected:
+            self.get_logger().info(text)
+        else:
+            self.get_logger().warning(text)
+
+
+def main(args=None) -> None:
+    """Run the voxelizer node (events executor: a fraction of the CPU at 2 kHz)."""
+    run_node('voxelizer_node', Voxelizer, args, executor=EventsExecutor)
