@@ -535,11 +535,13 @@ def _run_reference(run: RunData, override: Optional[float]) -> Tuple[Optional[fl
     if ref is not None:
         return ref, 'params.yaml'
     layers = run.layers
-    if run.control_start is not None and (run.control_start - 1) in run.maps:
-        base = run.control_start - 1
+    # control_start of params.yaml even for an open-loop run, so that an open-loop run
+    # gets the reference its closed-loop twin would pick
+    start = _as_int(_find_key(run.params, ('control_start', 'start_layer')))
+    if start is not None and (start - 1) in run.maps:
+        base = start - 1
     else:
-        before = [layer for layer in layers
-                  if run.control_start is None or layer < run.control_start]
+        before = [layer for layer in layers if start is None or layer < start]
         base = before[-1] if before else layers[-1]
     y = np.asarray(run.maps[base].y_s, dtype=np.float64).reshape(run.shape)
     ref = _auto_reference(y, run.part_mask(base))
@@ -593,7 +595,9 @@ def summarize_run(run_dir: PathLike, reference: Optional[float] = None,
     reference : float, optional
         y_d to measure errors against. Default: the reference in the power
         tables, else ``reference`` of ``params.yaml`` if a number, else the
-        SILC 'auto' rule (median over the interior of the last open-loop layer).
+        SILC 'auto' rule (median over the interior of the map of layer
+        ``control_start - 1`` of ``params.yaml``, for an open-loop run too, else
+        of the last layer).
         Give the closed-loop run's y_d when summarising an open-loop run for
         comparison.
     window_start : int, optional

@@ -214,6 +214,15 @@ def test_reference_fallbacks(tmp_path):
     # auto: median of the interior of layer 1 (control_start - 1) = 40
     assert s['reference'] == 40.0 and s['reference_source'].startswith('auto')
     assert s['layers'][3]['u_mean'] == 250.0
+    # open loop: the auto reference still comes from layer control_start - 1 (here 0, whose
+    # interior is 40; the last layer's is 41)
+    (run / 'params.yaml').write_text(yaml.safe_dump({'run': {'open_loop': True,
+                                                             'control_start': 1}}))
+    s = metrics.summarize_run(run)
+    assert s['reference'] == 40.0 and s['reference_source'].endswith('layer 0')
+    assert s['control_start'] is None
+    (run / 'params.yaml').write_text(yaml.safe_dump({'run': {'open_loop': True}}))
+    assert metrics.summarize_run(run)['reference'] == 41.0
     (run / 'params.yaml').write_text(yaml.safe_dump({'reference': 42.5, 'open_loop': True,
                                                      'control_start': 2}))
     s = metrics.summarize_run(run)
