@@ -229,3 +229,35 @@ def hidden(name: str) -> bool:
         True when any token starts with an underscore.
     """
     return any(tok.startswith('_') for tok in name.split('/') if tok)
+
+
+def settle_graph(node: Any, timeout: float, settle: float = 0.3) -> None:
+    """Wait for discovery: until the graph changed and then stayed unchanged for ``settle``.
+
+    Discovery of remote participants takes up to a few seconds on some hosts; without a
+    ros2 daemon this is the bounded wait ``--spin-time`` controls.
+
+    Parameters
+    ----------
+    node : rclpy.node.Node
+        The command's node.
+    timeout : float
+        Upper bound in seconds (the whole wait when nothing else is in the graph).
+    settle : float
+        Quiet time after the last change, in seconds.
+    """
+    def snapshot() -> Tuple[Any, Any]:
+        return (sorted((n, tuple(t)) for n, t in node.get_topic_names_and_types()),
+                sorted(node.get_node_names_and_namespaces()))
+
+    deadline = time.monotonic() + timeout
+    last = snapshot()
+    changed_at = None
+    while time.monotonic() < deadline:
+        time.sleep(0.02)
+        now = snapshot()
+        if now != last:
+            last = now
+            changed_at = time.monotonic()
+        elif changed_at is not None and time.monotonic() - changed_at >= settle:
+            return

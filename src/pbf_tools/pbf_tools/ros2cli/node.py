@@ -2,10 +2,9 @@
 """``ros2 node list``."""
 
 import argparse
-import time
 from typing import Any
 
-from pbf_tools.ros2cli.common import cli_node, hidden
+from pbf_tools.ros2cli.common import cli_node, hidden, settle_graph
 
 
 def add_parser(commands: Any) -> None:
@@ -24,7 +23,7 @@ def add_parser(commands: Any) -> None:
     p.add_argument('-a', '--all', action='store_true', help='Display all nodes even hidden ones')
     p.add_argument('-c', '--count-nodes', action='store_true',
                    help='Only display the number of nodes discovered')
-    p.add_argument('--spin-time', type=float, default=1.0,
+    p.add_argument('--spin-time', type=float, default=3.0,
                    help='Spin time in seconds to wait for discovery (default: %(default)s)')
     p.set_defaults(func=list_main)
 
@@ -32,7 +31,7 @@ def add_parser(commands: Any) -> None:
 def list_main(args: argparse.Namespace) -> int:
     """Print the fully qualified names of the nodes in the graph."""
     with cli_node('_ros2cli_node_list') as node:
-        time.sleep(max(0.0, args.spin_time))
+        settle_graph(node, max(0.0, args.spin_time))
         names = set()
         for name, namespace in node.get_node_names_and_namespaces():
             full = (namespace.rstrip('/') + '/' + name) if namespace else '/' + name

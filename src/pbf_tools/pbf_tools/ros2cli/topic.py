@@ -7,17 +7,18 @@ import sys
 import time
 from typing import Any, Callable, List, Optional
 
-from pbf_tools.ros2cli.common import CliError, cli_node, get_message_class, hidden
+from pbf_tools.ros2cli.common import (
+    CliError, cli_node, get_message_class, hidden, settle_graph)
 
-DEFAULT_SPIN_TIME = 1.0
-DEFAULT_TYPE_WAIT = 3.0
+DEFAULT_SPIN_TIME = 3.0
+DEFAULT_TYPE_WAIT = 4.0
 
 
 def _spin_time_arg(p: argparse.ArgumentParser, default: float) -> None:
     p.add_argument(
         '--spin-time', type=float, default=default, metavar='SPIN_TIME',
-        help='Spin time in seconds to wait for discovery (default: %(default)s); there is '
-             'no ros2 daemon here')
+        help='Upper bound in seconds of the wait for discovery (default: %(default)s); there '
+             'is no ros2 daemon here: the command returns once the graph has settled')
 
 
 def add_parser(commands: Any) -> None:
@@ -145,7 +146,7 @@ def _topic_types(node: Any, topic: str, timeout: float) -> List[str]:
 def list_main(args: argparse.Namespace) -> int:
     """Print the topics of the graph."""
     with cli_node('_ros2cli_topic_list') as node:
-        time.sleep(max(0.0, args.spin_time))
+        settle_graph(node, max(0.0, args.spin_time))
         topics = sorted(
             (n, t) for n, t in node.get_topic_names_and_types()
             if args.include_hidden_topics or not hidden(n))
@@ -176,6 +177,13 @@ def info_main(args: argparse.Namespace) -> int:
         types = _topic_types(node, topic, args.spin_time)
         if not types:
             raise CliError(f"Unknown topic '{topic}'")
+        def named() -> bool:
+            infos = (node.get_publishers_info_by_topic(topic)
+                     + node.get_subscriptions_info_by_topic(topic))
+            return all(i.node_name != '_NODE_NAME_UNKNOWN_' for i in infos)
+
+        if args.verbose:  # node names arrive after the endpoints
+            _wait_for(named, min(args.spin_time, 1.5))
         pubs = node.get_publishers_info_by_topic(topic)
         subs = node.get_subscriptions_info_by_topic(topic)
     sep = '\n' if args.verbose else ''
@@ -222,6 +230,9 @@ def echo_main(args: argparse.Namespace) -> int:
             if not types:
                 raise CliError(f"Could not determine the type for the passed topic '{topic}'")
             cls = get_message_class(types[0])
+        else:
+            # Give discovery a bounded chance so the QoS can follow the publishers.
+            _wait_for(lambda: bool(node.get_publishers_info_by_topic(topic)), args.spin_time)
         offered = [i.qos_profile for i in node.get_publishers_info_by_topic(topic)]
         base = qos.PLAY_DEFAULT_QOS if args.qos_profile == 'default' else qos.ECHO_QOS
         try:
