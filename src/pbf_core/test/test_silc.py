@@ -63,6 +63,41 @@ def test_linear_layer_model_matches_closed_form_and_converges():
     assert np.all(np.diff(norms[10:]) < 0)
 
 
+def test_real_layer_gain_of_a_small_prism_layer_matches_closed_form():
+    """With G_s = Q D_L P of pbf_core.layer_model, e(l+1) = (I - gamma G_s) e(l)."""
+    from pbf_core.layer_model import layer_gain
+    from pbf_core.thermal import ThermalModel
+    n1, n2 = 8, 6                      # 0.8 x 0.6 mm top layer, 0.1 mm elements
+    model = ThermalModel((n1, n2, 3), (0.1, 0.1, 0.04), 5e-4)
+    pts = [((i + 0.5) * 0.1, (j + 0.5) * 0.1)
+           for j in range(n2) for i in (range(n1) if j % 2 == 0 else range(n1 - 1, -1, -1))]
+    pos = np.array(pts)                # meander raster, one sample per element
+    grid = VoxelGrid(0.0, 0.0, 0.2, 4, 3)
+    vox = grid.voxel_of(pos)
+    sets = [np.flatnonzero(vox == v).tolist() for v in range(grid.num_voxels)]
+    gain = layer_gain(model, pos, sets, method='dense')
+    g = gain.g_s.toarray() if hasattr(gain.g_s, 'toarray') else np.asarray(gain.g_s)
+    assert g.shape == (12, 12) and np.all(np.diag(g) > 0)
+    lam = np.linalg.eigvals(g)
+    gamma = 1.0 / lam.real.max()                # in 1 / (K/W): y is the surface sum [K]
+    a = np.eye(12) - gamma * g
+    assert max(abs(np.linalg.eigvals(a))) < 1
+    d = np.linspace(-500.0, 500.0, 12)
+    cfg = _wide(gamma=gamma, reference=60000.0)
+    ctl = silc.SilcController(cfg, grid)
+    u = ctl.table().power
+    e_prev, first = None, None
+    for layer in range(40):
+        y = g @ u + d
+        e = cfg.reference - y
+        first = np.linalg.norm(e) if first is None else first
+        if e_prev is not None:
+            np.testing.assert_allclose(e, a @ e_prev, rtol=1e-9, atol=1e-6)
+        u = ctl.update(layer, y, grid).table.power
+        e_prev = e
+    assert np.linalg.norm(e_prev) < 1e-5 * first
+
+
 def test_open_loop_before_start_then_auto_reference_from_interior():
     """Nominal tables before start_layer; 'auto' y_d = median of the interior."""
     grid = VoxelGrid(0.0, 0.0, 1.0, 10, 9)
