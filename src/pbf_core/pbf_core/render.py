@@ -110,10 +110,10 @@ _C2 = _H * _C / _KB
 SOURCES = ('rosenthal', 'eagar_tsai')
 ORIENTATIONS = ('machine', 'scan')
 
-NOMINAL_INTERIOR_BACKGROUND = 150.0
+NOMINAL_INTERIOR_BACKGROUND = 160.0
 """Background rise [K] at the spot in the part interior used for calibration."""
 
-DEFAULT_EXPOSURE = 2.0057345e-05
+DEFAULT_EXPOSURE = 3.5111185e-05
 """Calibrated exposure [s] (see the module docstring and :func:`calibrate_exposure`)."""
 
 
@@ -137,9 +137,9 @@ class MeltPoolSource:
         1/e^2 spot diameter [mm], used by ``'eagar_tsai'`` only (sigma = d / 4).
     """
 
-    conductivity: float = 30.0
-    density: float = 7300.0
-    specific_heat: float = 690.0
+    conductivity: float = 33.5
+    density: float = 7900.0
+    specific_heat: float = 706.8
     absorptivity: float = 0.35
     source: str = 'rosenthal'
     spot_diameter: float = 0.07
@@ -252,6 +252,10 @@ class NoiseModel:
         Range of the blob peak signal [DN].
     spatter_radius : tuple of float
         Range of the blob radius (Gaussian sigma) [px].
+    subpixel : int
+        The spot sits at a random one of ``subpixel`` x ``subpixel`` sub-pixel offsets in
+        each frame (the scanner position is continuous), which makes the expected pixel
+        count an unbiased estimate of the isotherm area at any scan direction; 1 = off.
     bank_size : int
         Size of the standard-normal bank for shot and read noise.
     bank_seed : int
@@ -267,6 +271,7 @@ class NoiseModel:
     spatter_rate: float = 0.02
     spatter_peak: Tuple[float, float] = (80.0, 255.0)
     spatter_radius: Tuple[float, float] = (0.7, 2.0)
+    subpixel: int = 4
     bank_size: int = 1 << 18
     bank_seed: int = 20240601
 
@@ -278,6 +283,8 @@ class NoiseModel:
             raise ValueError(f'spatter_rate must be in [0, 1], got {self.spatter_rate!r}')
         if self.max_shift < 0:
             raise ValueError(f'max_shift must be >= 0, got {self.max_shift!r}')
+        if self.subpixel < 1:
+            raise ValueError(f'subpixel must be >= 1, got {self.subpixel!r}')
 
     @classmethod
     def off(cls) -> 'NoiseModel':
@@ -303,6 +310,10 @@ class RenderConfig:
         Points per pixel side for the pixel average of the source kernel.
     threshold : int
         Melt-pool threshold [DN], inclusive (``>=``) as in :mod:`pbf_core.meltpool`.
+    gradient_radius : float
+        The background plane ``T_bg + g . r`` is a local linearisation: each coordinate of
+        ``r`` is clipped to +-``gradient_radius`` [mm] (flat beyond), so a steep gradient
+        (the ridge of the previous track) is not extrapolated across the whole frame.
     """
 
     pool: MeltPoolSource = field(default_factory=MeltPoolSource)
@@ -311,6 +322,7 @@ class RenderConfig:
     orientation: str = 'machine'
     supersample: int = 4
     threshold: int = 100
+    gradient_radius: float = 0.1
 
     def __post_init__(self) -> None:
         if self.orientation not in ORIENTATIONS:
@@ -318,6 +330,8 @@ class RenderConfig:
                 f'orientation must be one of {ORIENTATIONS}, got {self.orientation!r}')
         if self.supersample < 1:
             raise ValueError(f'supersample must be >= 1, got {self.supersample!r}')
+        if not self.gradient_radius >= 0:
+            raise ValueError(f'gradient_radius must be >= 0 mm, got {self.gradient_radius!r}')
 
 
 def band_radiance(temperature: Union[float, np.ndarray], band: Sequence[float] = (800.0, 950.0),
@@ -357,7 +371,7 @@ def _source_kernel(pool: MeltPoolSource, velocity: float, u: np.ndarray,
     alpha = pool.diffusivity
     v = velocity * 1e-3
     if pool.source == 'rosenthal':
-        r = np.hypot(u, w)
+        r = np.maximum(np.hypot(u, w), 1e-7)      # 0.1 um: only the singular point itself
         return np.exp(-v * (u + r) / (2.0 * alpha)) / (2.0 * math.pi * k * r)
     # Eagar-Tsai: superposition of instantaneous Gaussian surface sources,
     # T = int_0^inf 2/(rho c) / (2 pi (2 a t + s^2)) / sqrt(4 pi a t)
@@ -408,8 +422,9 @@ class FrameRenderer:
         self._cols = (np.arange(nx) - (nx - 1) / 2.0) * cam.pixel_size
         self._rows = (np.arange(ny) - (ny - 1) / 2.0) * cam.pixel_size
         self._fx, self._fy = np.meshgrid(self._cols, self._rows)
-        self._fx = self._fx.astype(np.float32)
-        self._fy = self._fy.astype(np.float32)
+        rg = self.config.gradient_radius
+        self._fx = np.clip(self._fx, -rg, rg).astype(np.float32)
+        self._fy = np.clip(self._fy, -rg, rg).astype(np.float32)
         self._kernels: Dict[Tuple[float, float], np.ndarray] = {}
         self._build_lut()
         self._buf = np.empty(self.shape, dtype=np.float32)
@@ -469,7 +484,8 @@ class FrameRenderer:
         target = (thr - 0.5 - cam.black_level) / cam.dn_per_electron
         return self._invert(self._electrons, target, 0.0, 1.0e5)
 
-    def kernel(self, velocity: float, direction: float) -> np.ndarray:
+    def kernel(self, velocity: float, direction: float,
+               offset: Tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
         """Pixel-averaged source kernel [K per absorbed W] for a scan state.
 
         Parameters
@@ -478,6 +494,8 @@ class FrameRenderer:
             Scan speed [mm/s], > 0.
         direction : float
             Scan direction [rad] from +x (machine axes).
+        offset : (float, float)
+            Sub-pixel offset of the spot (rows, columns) [px] from the frame centre.
 
         Returns
         -------
@@ -486,7 +504,8 @@ class FrameRenderer:
         """
         if self.config.orientation == 'scan':
             direction = 0.0
-        key = (round(float(velocity), 6), round(float(direction) % (2 * math.pi), 9))
+        key = (round(float(velocity), 6), round(float(direction) % (2 * math.pi), 9),
+               float(offset[0]), float(offset[1]))
         ker = self._kernels.get(key)
         if ker is not None:
             return ker
@@ -495,8 +514,10 @@ class FrameRenderer:
         m = self._margin
         s = self.config.supersample
         sub = (np.arange(s) + 0.5) / s - 0.5
-        cols = ((np.arange(-m, nx + m) - (nx - 1) / 2.0)[:, None] + sub[None, :]).ravel()
-        rows = ((np.arange(-m, ny + m) - (ny - 1) / 2.0)[:, None] + sub[None, :]).ravel()
+        cols = ((np.arange(-m, nx + m) - (nx - 1) / 2.0 - key[3])[:, None]
+                + sub[None, :]).ravel()
+        rows = ((np.arange(-m, ny + m) - (ny - 1) / 2.0 - key[2])[:, None]
+                + sub[None, :]).ravel()
         fx, fy = np.meshgrid(cols * cam.pixel_size * 1e-3, rows * cam.pixel_size * 1e-3)
         c, sn = math.cos(key[1]), math.sin(key[1])
         u = c * fx + sn * fy
@@ -528,7 +549,7 @@ class FrameRenderer:
             Background rise at the spot [K], or a full frame-shaped patch [K].
         gradient : (float, float)
             Background gradient (dT/dx, dT/dy) in machine axes [K/mm]; used only
-            with a scalar ``background``.
+            with a scalar ``background``, within ``gradient_radius`` of the spot.
         shift : (int, int)
             Pool position shift (rows, columns) [px], within the jitter margin.
 
@@ -542,12 +563,12 @@ class FrameRenderer:
         return out
 
     def _temperature(self, out: np.ndarray, power: float, velocity: float, direction: float,
-                     background, gradient, shift) -> None:
+                     background, gradient, shift, offset=(0.0, 0.0)) -> None:
         ny, nx = self.shape
         if power > 0 and velocity > 0:
             m = self._margin
             dy, dx = shift
-            ker = self.kernel(velocity, direction)
+            ker = self.kernel(velocity, direction, offset)
             np.multiply(ker[m + dy:m + dy + ny, m + dx:m + dx + nx], np.float32(power), out=out)
         else:
             out.fill(0.0)
@@ -613,20 +634,24 @@ class FrameRenderer:
             return sig.astype(np.uint8)
         if rng is None:
             raise ValueError('rng (numpy.random.Generator) is required when noise is enabled')
-        # draws in a fixed order: jitter (3 normals), bank offset, spatter
+        # draws in a fixed order: jitter (3 normals), sub-pixel cell, bank offset, spatter
         jit = rng.standard_normal(3)
+        ns = nz.subpixel
+        cell = int(rng.integers(0, ns * ns)) if ns > 1 else 0
+        off = ((cell // ns + 0.5) / ns - 0.5, (cell % ns + 0.5) / ns - 0.5) if ns > 1 else (
+            0.0, 0.0)
         p = power * math.exp(nz.power_jitter * jit[0] - 0.5 * nz.power_jitter ** 2)
         m = self._margin
         shift = (int(min(m, max(-m, round(nz.position_jitter * jit[1])))),
                  int(min(m, max(-m, round(nz.position_jitter * jit[2])))))
         t = self._buf
-        self._temperature(t, p, velocity, direction, background, gradient, shift)
+        self._temperature(t, p, velocity, direction, background, gradient, shift, off)
         sig = self.mean_signal(t)
         cam = self.config.camera
         g = np.float32(cam.dn_per_electron)
-        off = int(rng.integers(0, nz.bank_size))
+        start = int(rng.integers(0, nz.bank_size))
         n = self.shape[0] * self.shape[1]
-        z = self._bank[off:off + n].reshape(self.shape)
+        z = self._bank[start:start + n].reshape(self.shape)
         if rng.random() < nz.spatter_rate:
             self._add_spatter(sig, rng)
         # variance in DN^2: shot g * (DN - black) + (g * read)^2

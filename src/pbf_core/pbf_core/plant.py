@@ -1,0 +1,614 @@
+"""Simulated PBF plant: runs one layer's SCAN job on the core thermal model, renders frames.
+
+What one layer does (:func:`simulate_layer`)
+--------------------------------------------
+1. The job (:class:`pbf_core.jobfile.ScanJob`) is sampled at the camera rate with the
+   project's convention (:func:`pbf_core.jobfile.job_samples`): positions ``p(0..N_t)``
+   along the marks, inputs ``u_t(0..N_t - 1)`` (the power of the mark the laser runs over
+   just after ``p(n)``). The laser follows the marks at their velocity; jump segments are
+   run at their own velocity and give *idle time* (laser off) between the two camera
+   instants around them (delays are not modelled).
+2. At every camera period the thermal state of the layer's window advances by the core
+   model, :meth:`pbf_core.thermal.ThermalModel.step`, ``x(k+1) = A x(k) + B h(k) u_t(k)``
+   with the model's own laser mask ``h(k)`` at ``p(k)`` (``'point'`` by default, the
+   paper's), followed by ``round(idle / h_s)`` laser-off steps of a second core model whose
+   period is the first one's sub-step ``h_s`` when a jump lies in the interval. The plant
+   adds no physics: with no jumps the state is exactly the core model's simulation of the
+   same input (tested to 1e-9).
+3. Frame ``k`` (``y_t(k+1)``) is rendered at ``p(k+1)`` by :class:`pbf_core.render.FrameRenderer`
+   from the background field of ``x(k+1)``: the top-layer temperature at ``p(k+1)``
+   (bilinear over the solid elements around it) and its gradient, plus the sub-mesh
+   Rosenthal source of the power ``u_t(k)`` along the scan direction at ``p(k+1)``.
+4. Between layers (:func:`recoat`): the window shifts down one layer (the bottom layer joins
+   the substrate boundary), a new powder layer at ambient is added and, as in the paper's
+   Assumption 2, the whole window restarts at ambient (``recoat_time=None``, default). With a
+   finite ``recoat_time`` the shifted state cools for that long (backward Euler, core model)
+   instead.
+
+The window
+----------
+The thermal window covers the part's footprint over all layers plus ``margin``; elements
+are ``mesh_size`` wide and one layer (40 um) thick, ``window_layers`` deep (default 25 layers,
+1 mm, so that heat is carried from track to track: DESIGN.md section 9). Element ``(i, j, d)``
+is solid where the part's section of layer ``l - (L - 1 - d)`` contains its centre (the build
+plate, solid, below layer 0); powder is removed (``powder_mode='excluded'``: adiabatic part
+edges; loose powder conducts ~100 times less than the part).
+
+Calibration and gain (defaults, measured in ``test_plant.py`` / ``bench/bench_plant.py``)
+---------------------------------------------------------------------------------------
+The camera exposure of :mod:`pbf_core.render` is calibrated with the interior background
+of this plant (:data:`pbf_core.render.NOMINAL_INTERIOR_BACKGROUND`), so that at 250 W,
+0.8 m/s the interior of the prism gives about 40 px. See :func:`simulate_layer` for the
+numbers.
+
+Units: mm, s, W, K (rise over ambient).
+"""
+
+from dataclasses import dataclass, field, replace
+import math
+import time
+from typing import List, Optional, Sequence
+
+import numpy as np
+import scipy.sparse as sp
+from shapely import contains_xy
+
+from . import jobfile
+from .geometry import Part
+from .render import FrameRenderer, RenderConfig
+from .scanpath import mark_runs, sample_marks
+from .thermal import Material, STEEL, ThermalModel
+
+__all__ = [
+    'PlantConfig', 'PlantState', 'LayerResult', 'LayerInputs', 'new_build', 'layer_inputs',
+    'simulate_layer', 'recoat', 'run_layers', 'window_mask',
+]
+
+MASK_KINDS = ('point', 'distributed', 'gaussian')
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """Settings of the simulated plant.
+
+    Attributes
+    ----------
+    mesh_size : float
+        Lateral element size dx = dy [mm].
+    window_layers : int
+        ``L``: layers in the thermal window (each one layer thick).
+    margin : float
+        Lateral margin of the window around the part's footprint [mm].
+    material : pbf_core.thermal.Material
+        Solid material of the part (and plate).
+    absorptivity : float
+        Absorbed fraction of the laser power (thermal model and melt-pool source alike).
+    mask_kind : {'point', 'distributed', 'gaussian'}
+        Laser mask of the thermal model (:meth:`ThermalModel.laser_mask`).
+    mask_sigma : float
+        Spot sigma [mm] for ``mask_kind='gaussian'``.
+    mask_subsamples : int
+        The input of a camera period is spread over the model's masks at this many points
+        along the path it covers (1: the paper's single mask at ``p(k)``).
+    sample_rate : float
+        Camera rate [Hz] (the model's sample period is its inverse).
+    sampling : {'carry', 'restart'}
+        Camera clock over jumps (see :mod:`pbf_core.scanpath`).
+    jump_cooling : bool
+        Add the jump time as laser-off cooling (see the module docstring).
+    recoat_time : float or None
+        None: Assumption 2 (ambient at each new layer); else cooling time [s] after the shift.
+    render : pbf_core.render.RenderConfig
+        Camera and melt-pool source.
+    """
+
+    mesh_size: float = 0.2
+    window_layers: int = 25
+    margin: float = 0.3
+    material: Material = STEEL
+    absorptivity: float = 0.35
+    mask_kind: str = 'point'
+    mask_sigma: float = 0.03
+    mask_subsamples: int = 4
+    sample_rate: float = 2000.0
+    sampling: str = 'carry'
+    jump_cooling: bool = True
+    recoat_time: Optional[float] = None
+    render: RenderConfig = field(default_factory=RenderConfig)
+
+    def __post_init__(self) -> None:
+        if not self.mesh_size > 0:
+            raise ValueError(f'mesh_size must be > 0 mm, got {self.mesh_size!r}')
+        if int(self.window_layers) != self.window_layers or self.window_layers < 1:
+            raise ValueError(f'window_layers must be a positive int, got {self.window_layers!r}')
+        if int(self.mask_subsamples) != self.mask_subsamples or self.mask_subsamples < 1:
+            raise ValueError(f'mask_subsamples must be a positive int, '
+                             f'got {self.mask_subsamples!r}')
+        if self.mask_kind not in MASK_KINDS:
+            raise ValueError(f'mask_kind must be one of {MASK_KINDS}, got {self.mask_kind!r}')
+        if not 0 < self.absorptivity <= 1:
+            raise ValueError(f'absorptivity must be in (0, 1], got {self.absorptivity!r}')
+        if self.sampling not in ('carry', 'restart'):
+            raise ValueError(f"sampling must be one of ('carry', 'restart'), "
+                             f'got {self.sampling!r}')
+        if self.recoat_time is not None and not self.recoat_time > 0:
+            raise ValueError(f'recoat_time must be None or > 0 s, got {self.recoat_time!r}')
+        if not self.sample_rate > 0:
+            raise ValueError(f'sample_rate must be > 0 Hz, got {self.sample_rate!r}')
+
+
+@dataclass
+class PlantState:
+    """Thermal state of a build between layers.
+
+    Attributes
+    ----------
+    part : pbf_core.geometry.Part
+        The part (its sections give the solid mask).
+    layer : int
+        The next layer to run (0-based).
+    origin : (float, float)
+        Corner of the window [mm].
+    shape : (int, int, int)
+        ``(N1, N2, L)``.
+    x : numpy.ndarray
+        State vector of the window for ``layer`` (at its start), ``phi`` order.
+    """
+
+    part: Part
+    layer: int
+    origin: tuple
+    shape: tuple
+    x: np.ndarray
+
+
+@dataclass
+class LayerInputs:
+    """A job sampled for the plant.
+
+    Attributes
+    ----------
+    positions : numpy.ndarray, shape (N_t + 1, 2)
+        ``p(0..N_t)`` [mm].
+    power : numpy.ndarray, shape (N_t,)
+        ``u_t(0..N_t - 1)`` [W].
+    velocity : float
+        Mark speed [mm/s].
+    direction : numpy.ndarray, shape (N_t + 1,)
+        Scan direction at each sample [rad from +x].
+    idle : numpy.ndarray, shape (N_t,)
+        Laser-off (jump) time inside each camera interval [s].
+    scan_time : float
+        Mark plus jump time of the layer [s].
+    track : numpy.ndarray of int64, shape (N_t + 1,)
+        Track id of each sample (a new track after a jump or a turn of more than 10 deg).
+    sub_positions : numpy.ndarray, shape (N_t, m, 2)
+        Laser positions at the middles of ``m`` equal parts of each camera interval's mark
+        time (where the deposit of the interval goes).
+    sub_track : numpy.ndarray of int64, shape (N_t, m)
+        Track id of each sub-position.
+    """
+
+    positions: np.ndarray
+    power: np.ndarray
+    velocity: float
+    direction: np.ndarray
+    idle: np.ndarray
+    scan_time: float
+    track: np.ndarray
+    sub_positions: np.ndarray
+    sub_track: np.ndarray
+
+    @property
+    def num_samples(self) -> int:
+        """``N_t``."""
+        return len(self.power)
+
+
+@dataclass
+class LayerResult:
+    """One layer run by the plant.
+
+    Attributes
+    ----------
+    layer : int
+        Layer index.
+    frames : numpy.ndarray of uint8, shape (N_t, 64, 64)
+        Frame ``k`` is ``y_t(k+1)`` at ``p(k+1)``.
+    positions : numpy.ndarray, shape (N_t + 1, 2)
+        ``p(0..N_t)`` [mm].
+    powers : numpy.ndarray, shape (N_t,)
+        ``u_t(0..N_t - 1)`` [W].
+    background : numpy.ndarray, shape (N_t,)
+        Background rise at ``p(k+1)`` given to the renderer [K] (bilinear, solid elements).
+    gradient : numpy.ndarray, shape (N_t, 2)
+        Background gradient (d/dx, d/dy) [K/mm].
+    spot_temperature : numpy.ndarray, shape (N_t,)
+        ``x(k+1)`` of the top element holding ``p(k+1)`` (Example 2's point measurement).
+    state : numpy.ndarray
+        ``x(N_t)`` at the end of the layer (before recoat).
+    scan_time : float
+        Time the machine takes to scan the layer (marks and jumps) [s].
+    thermal_time, render_time, wall_time : float
+        Wall-clock seconds in the thermal steps, in rendering, and in total.
+    """
+
+    layer: int
+    frames: np.ndarray
+    positions: np.ndarray
+    powers: np.ndarray
+    background: np.ndarray
+    gradient: np.ndarray
+    spot_temperature: np.ndarray
+    state: np.ndarray
+    scan_time: float
+    thermal_time: float
+    render_time: float
+    wall_time: float
+
+    @property
+    def num_samples(self) -> int:
+        """``N_t``."""
+        return len(self.powers)
+
+    @property
+    def realtime_factor(self) -> float:
+        """Scan time over wall time (> 1: faster than the machine)."""
+        return self.scan_time / self.wall_time if self.wall_time > 0 else math.inf
+
+
+# --------------------------------------------------------------------------- window
+
+def _window(part: Part, config: PlantConfig):
+    x0, y0, x1, y1 = part.footprint
+    m = config.margin
+    d = config.mesh_size
+    n1 = int(math.ceil((x1 - x0 + 2 * m) / d))
+    n2 = int(math.ceil((y1 - y0 + 2 * m) / d))
+    cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
+    origin = (cx - 0.5 * n1 * d, cy - 0.5 * n2 * d)
+    return origin, (n1, n2, int(config.window_layers))
+
+
+def window_mask(part: Part, layer: int, origin: Sequence[float], shape: Sequence[int],
+                mesh_size: float) -> np.ndarray:
+    """Solid mask ``(N1, N2, L)`` of the window while ``layer`` is scanned.
+
+    Window layer ``d`` (0 = bottom) holds part layer ``layer - (L - 1 - d)``; below part
+    layer 0 lies the build plate (solid).
+    """
+    n1, n2, n_l = shape
+    xs = origin[0] + (np.arange(n1) + 0.5) * mesh_size
+    ys = origin[1] + (np.arange(n2) + 0.5) * mesh_size
+    gx, gy = np.meshgrid(xs, ys, indexing='ij')
+    out = np.ones((n1, n2, n_l), dtype=bool)
+    for d in range(n_l):
+        lay = layer - (n_l - 1 - d)
+        if lay >= 0:
+            out[:, :, d] = contains_xy(part.section(lay), gx, gy)
+    return out
+
+
+def _model(part: Part, layer: int, origin, shape, config: PlantConfig,
+           dt: Optional[float] = None, scheme: str = 'explicit',
+           substeps: Optional[int] = None) -> ThermalModel:
+    mask = window_mask(part, layer, origin, shape, config.mesh_size)
+    return ThermalModel(shape, (config.mesh_size, config.mesh_size, part.layer_thickness),
+                        1.0 / config.sample_rate if dt is None else dt,
+                        material=config.material, mask=mask, powder_mode='excluded',
+                        scheme=scheme, substeps=substeps, absorptivity=config.absorptivity,
+                        origin=origin)
+
+
+def new_build(part: Part, config: Optional[PlantConfig] = None) -> PlantState:
+    """Start a build: layer 0, the window at ambient.
+
+    Parameters
+    ----------
+    part : pbf_core.geometry.Part
+        The part.
+    config : PlantConfig, optional
+        Plant settings.
+
+    Returns
+    -------
+    PlantState
+    """
+    config = config if config is not None else PlantConfig()
+    origin, shape = _window(part, config)
+    return PlantState(part, 0, origin, shape, np.zeros(int(np.prod(shape))))
+
+
+# --------------------------------------------------------------------------- inputs
+
+def layer_inputs(job: jobfile.ScanJob, config: Optional[PlantConfig] = None) -> LayerInputs:
+    """Sample a job for the plant (positions, powers, directions, idle time).
+
+    Parameters
+    ----------
+    job : pbf_core.jobfile.ScanJob
+        One layer's job (as read by :func:`pbf_core.jobfile.read_job`).
+    config : PlantConfig, optional
+        For the sample rate and sampling mode.
+
+    Returns
+    -------
+    LayerInputs
+
+    Raises
+    ------
+    ValueError
+        If the marks have no single known velocity, or a jump has no positive velocity.
+    """
+    config = config if config is not None else PlantConfig()
+    m_sub = int(config.mask_subsamples)
+    js = jobfile.job_samples(job, config.sample_rate, config.sampling)
+    seg = job.segments()
+    marks = ~seg.jump
+    mi = np.flatnonzero(marks)
+    if mi.size == 0 or js.num_samples < 1:
+        z = np.zeros(0)
+        n = len(js.positions)
+        return LayerInputs(np.zeros((n, 2)), z, 0.0, np.zeros(n), z, 0.0,
+                           np.zeros(n, np.int64), np.zeros((0, m_sub, 2)),
+                           np.zeros((0, m_sub), np.int64))
+    vel = float(seg.velocity[mi[0]])
+    lengths = np.hypot(*(seg.ends - seg.starts).T)
+    jumps = np.flatnonzero(seg.jump)
+    if jumps.size and not np.all(seg.velocity[jumps] > 0):
+        raise ValueError('jump segments need a positive velocity')
+    seg_time = np.where(seg.jump, lengths / np.where(seg.jump, seg.velocity, 1.0), 0.0)
+    jump_before = np.concatenate([[0.0], np.cumsum(seg_time)])[mi]   # idle before mark j
+    # the same sampling as jobfile.job_samples, keeping arc and vector
+    starts, ends = seg.starts[mi], seg.ends[mi]
+    after_jump = np.concatenate([[True], np.diff(mi) > 1])
+    runs = mark_runs(starts, ends, breaks=after_jump)
+    s = sample_marks(starts, ends, vel / config.sample_rate, config.sampling, runs)
+    if not np.array_equal(s.positions, js.positions):
+        raise RuntimeError('plant sampling disagrees with pbf_core.jobfile.job_samples')
+    idle = np.diff(jump_before[s.vector])          # jump time between two camera instants
+    d = ends[s.vector] - starts[s.vector]
+    direction = np.arctan2(d[:, 1], d[:, 0])
+    scan_time = float(lengths[mi].sum() / vel + seg_time.sum())
+    # track ids of the marks: new after a jump (or a path break) or a turn > 10 deg
+    ang = np.arctan2((ends - starts)[:, 1], (ends - starts)[:, 0])
+    turn = np.abs(np.angle(np.exp(1j * np.diff(ang)))) > math.radians(10.0)
+    chained = np.all(np.isclose(starts[1:], ends[:-1], rtol=0.0, atol=1e-9), axis=1)
+    new = np.concatenate([[True], after_jump[1:] | turn | ~chained])
+    track_of = np.cumsum(new) - 1
+    # deposit points: middles of m equal parts of each interval's arc
+    cum = np.concatenate([[0.0], np.cumsum(lengths[mi])])
+    frac = (np.arange(m_sub) + 0.5) / m_sub
+    sub_arc = s.arc[:-1, None] + frac[None, :] * np.diff(s.arc)[:, None]
+    j = np.clip(np.searchsorted(cum, sub_arc, side='right') - 1, 0, len(mi) - 1)
+    t = (sub_arc - cum[j]) / np.where(lengths[mi][j] > 0, lengths[mi][j], 1.0)
+    sub_pos = starts[j] + t[..., None] * (ends[j] - starts[j])
+    return LayerInputs(js.positions, np.asarray(js.power, dtype=float), vel, direction, idle,
+                       scan_time, track_of[s.vector], sub_pos, track_of[j])
+
+
+def _laser_masks(model: ThermalModel, points: np.ndarray, kind: str, kwargs) -> sp.csr_matrix:
+    """Rows ``h`` of the model's masks at ``points`` (vectorised for ``'point'``)."""
+    if kind != 'point':
+        return model.laser_masks(points, kind, **kwargs)
+    for p in (points[np.argmin(points[:, 0])], points[np.argmax(points[:, 0])],
+              points[np.argmin(points[:, 1])], points[np.argmax(points[:, 1])]):
+        model.element_of(p)                       # the model's range check
+    d1 = np.floor((points[:, 0] - model.origin[0]) / model.spacing[0]).astype(np.int64)
+    d2 = np.floor((points[:, 1] - model.origin[1]) / model.spacing[1]).astype(np.int64)
+    n = len(points)
+    return sp.csr_matrix((np.ones(n), (np.arange(n), d1 + d2 * model.shape[0])),
+                         shape=(n, model.num_inputs))
+
+
+def _surface_stencil(model: ThermalModel, points: np.ndarray):
+    """Bilinear weights over solid top elements: value and gradient at each point."""
+    n1, n2, _ = model.shape
+    dx, dy = model.spacing[:2]
+    ox, oy = model.origin
+    fx = (points[:, 0] - ox) / dx - 0.5
+    fy = (points[:, 1] - oy) / dy - 0.5
+    i0 = np.clip(np.floor(fx).astype(np.int64), 0, n1 - 2)
+    j0 = np.clip(np.floor(fy).astype(np.int64), 0, n2 - 2)
+    tx = np.clip(fx - i0, 0.0, 1.0)
+    ty = np.clip(fy - j0, 0.0, 1.0)
+    top = model.top_indices
+    act = model.active[:, :, -1]
+    idx = np.empty((len(points), 4), dtype=np.int64)
+    w = np.empty((len(points), 4))
+    gxw = np.zeros((len(points), 4))
+    gyw = np.zeros((len(points), 4))
+    corners = ((0, 0), (1, 0), (0, 1), (1, 1))
+    on = np.empty((len(points), 4), dtype=bool)
+    for c, (a, b) in enumerate(corners):
+        ii, jj = i0 + a, j0 + b
+        idx[:, c] = top[ii + jj * n1]
+        on[:, c] = act[ii, jj]
+        w[:, c] = (tx if a else 1 - tx) * (ty if b else 1 - ty)
+        gxw[:, c] = (1 if a else -1) * (ty if b else 1 - ty) / dx
+        gyw[:, c] = (1 if b else -1) * (tx if a else 1 - tx) / dy
+    w = w * on
+    s = w.sum(axis=1, keepdims=True)
+    w = np.divide(w, s, out=np.zeros_like(w), where=s > 0)
+    full = on.all(axis=1, keepdims=True)
+    return idx, w, gxw * full, gyw * full
+
+
+# --------------------------------------------------------------------------- layer
+
+def simulate_layer(job: jobfile.ScanJob, state: PlantState,
+                   config: Optional[PlantConfig] = None,
+                   rng: Optional[np.random.Generator] = None,
+                   renderer: Optional[FrameRenderer] = None) -> LayerResult:
+    """Run one layer's job: thermal steps of the core model and rendered frames.
+
+    Parameters
+    ----------
+    job : pbf_core.jobfile.ScanJob
+        The layer's job.
+    state : PlantState
+        Build state at the start of ``state.layer`` (see :func:`new_build`, :func:`recoat`).
+    config : PlantConfig, optional
+        Plant settings (the same for the whole build).
+    rng : numpy.random.Generator, optional
+        Noise source; required when the renderer's noise is enabled.
+    renderer : pbf_core.render.FrameRenderer, optional
+        Reuse a renderer (its kernel cache) across layers; default one from ``config``.
+
+    Returns
+    -------
+    LayerResult
+        ``state`` itself is not modified; the end state is ``result.state``.
+    """
+    t_wall = time.perf_counter()
+    config = config if config is not None else PlantConfig()
+    ren = renderer if renderer is not None else FrameRenderer(config.render)
+    part = state.part
+    inp = layer_inputs(job, config)
+    model = _model(part, state.layer, state.origin, state.shape, config)
+    cool = None
+    if config.jump_cooling and np.any(inp.idle > 0):
+        cool = _model(part, state.layer, state.origin, state.shape, config, dt=model.substep,
+                      substeps=1)
+    n_t = inp.num_samples
+    ny, nx = config.render.camera.shape
+    frames = np.empty((n_t, ny, nx), dtype=np.uint8)
+    bg = np.zeros(n_t)
+    grad = np.zeros((n_t, 2))
+    spot = np.zeros(n_t)
+    n = model.num_states
+    n_in = model.num_inputs
+    # superposition: x = x_bg (heat of every earlier track, the renderer's background)
+    #                  + x_trk (the track the frame is on, drawn by the sub-mesh source)
+    if n_t:
+        idx, w, gxw, gyw = _surface_stencil(model, inp.positions[1:])
+        kwargs = {'sigma': config.mask_sigma} if config.mask_kind == 'gaussian' else {}
+        m_sub = inp.sub_positions.shape[1]
+        sub = _laser_masks(model, inp.sub_positions.reshape(-1, 2), config.mask_kind, kwargs)
+        own = (inp.sub_track == inp.track[1:, None]).ravel().astype(float)
+        group = sp.csr_matrix((np.full(n_t * m_sub, 1.0 / m_sub),
+                               (np.repeat(np.arange(n_t), m_sub), np.arange(n_t * m_sub))),
+                              shape=(n_t, n_t * m_sub))
+        m_own = sp.csr_matrix(group @ sp.diags(own) @ sub)
+        m_old = sp.csr_matrix(group @ sp.diags(1.0 - own) @ sub)
+        m_own.sum_duplicates()
+        m_old.sum_duplicates()
+        spot_idx = np.array([model.top_indices[a + b * model.shape[0]] for a, b in
+                             (model.element_of(p) for p in inp.positions[1:])])
+        n_cool = np.floor(inp.idle / model.substep + 0.5).astype(np.int64)
+    t_th = 0.0
+    t_rd = 0.0
+    h_new = np.zeros(n_in)
+    h_old = np.zeros(n_in)
+    x_bg = np.array(state.x, dtype=float)
+    x_trk = np.zeros(n)
+    cur = -1
+    for k in range(n_t):
+        t0 = time.perf_counter()
+        trk = inp.track[k + 1]
+        if trk != cur:                      # the frame is on a new track
+            x_bg += x_trk
+            x_trk.fill(0.0)
+            cur = trk
+        a, b = m_own.indptr[k], m_own.indptr[k + 1]
+        h_new[m_own.indices[a:b]] = m_own.data[a:b]
+        x_trk = model.step(x_trk, h_new, inp.power[k])
+        h_new[m_own.indices[a:b]] = 0.0
+        a, b = m_old.indptr[k], m_old.indptr[k + 1]
+        if b > a:
+            h_old[m_old.indices[a:b]] = m_old.data[a:b]
+            x_bg = model.step(x_bg, h_old, inp.power[k])
+            h_old[m_old.indices[a:b]] = 0.0
+        else:
+            x_bg = model.step(x_bg)
+        if cool is not None:
+            for _ in range(int(n_cool[k])):
+                x_bg = cool.step(x_bg)
+                x_trk = cool.step(x_trk)
+        xs = x_bg[idx[k]]
+        b = float(xs @ w[k])
+        g = (float(xs @ gxw[k]), float(xs @ gyw[k]))
+        bg[k] = b
+        grad[k] = g
+        spot[k] = x_bg[spot_idx[k]] + x_trk[spot_idx[k]]
+        t1 = time.perf_counter()
+        frames[k] = ren.render(inp.power[k], inp.velocity, inp.direction[k + 1], b, g, rng=rng)
+        t_rd += time.perf_counter() - t1
+        t_th += t1 - t0
+    x = x_bg + x_trk
+    return LayerResult(state.layer, frames, inp.positions, inp.power, bg, grad, spot, x,
+                       inp.scan_time, t_th, t_rd, time.perf_counter() - t_wall)
+
+
+def recoat(state: PlantState, result: LayerResult,
+           config: Optional[PlantConfig] = None) -> PlantState:
+    """State at the start of the next layer.
+
+    Assumption 2 (``recoat_time=None``): the window restarts at ambient. Otherwise the
+    layer-end state is shifted down one layer (Eq. recoat, ``Delta_1``; the new top layer at
+    ambient) and cools for ``recoat_time`` with the core model (backward Euler, 20 steps).
+
+    Parameters
+    ----------
+    state : PlantState
+        State the layer started from.
+    result : LayerResult
+        The layer just run.
+    config : PlantConfig, optional
+        Plant settings.
+
+    Returns
+    -------
+    PlantState
+    """
+    config = config if config is not None else PlantConfig()
+    nxt = state.layer + 1
+    n = int(np.prod(state.shape))
+    if config.recoat_time is None:
+        return replace(state, layer=nxt, x=np.zeros(n))
+    model = _model(state.part, min(nxt, state.part.num_layers - 1), state.origin, state.shape,
+                   config, dt=config.recoat_time, scheme='implicit', substeps=20)
+    x = model.recoat(result.state, reset='none') * model.active.ravel(order='F')
+    return replace(state, layer=nxt, x=model.step(x))
+
+
+def run_layers(part: Part, layers: int, config: Optional[PlantConfig] = None,
+               power: float = 250.0, seed: int = 0, scan_params=None,
+               grid=None) -> List[LayerResult]:
+    """Open loop at constant power for layers ``0 .. layers - 1`` (tests, benchmarks).
+
+    Parameters
+    ----------
+    part : pbf_core.geometry.Part
+        The part.
+    layers : int
+        Number of layers from layer 0.
+    config : PlantConfig, optional
+        Plant settings.
+    power : float
+        Constant laser power [W].
+    seed : int
+        Seed of the noise generator.
+    scan_params : pbf_core.scanpath.ScanParams, optional
+        Scan plan parameters.
+    grid : pbf_core.grid.VoxelGrid, optional
+        Voxel grid of the jobs.
+
+    Returns
+    -------
+    list of LayerResult
+    """
+    from .scanpath import plan_layer
+    config = config if config is not None else PlantConfig()
+    rng = np.random.default_rng(seed)
+    ren = FrameRenderer(config.render)
+    state = new_build(part, config)
+    out = []
+    for lay in range(layers):
+        plan = plan_layer(part, lay, scan_params, grid)
+        job = jobfile.build_job(plan, np.full(plan.num_voxels, np.nan), nominal_power=power,
+                                max_power=max(400.0, power))
+        res = simulate_layer(job, state, config, rng, ren)
+        out.append(res)
+        state = recoat(state, res, config)
+    return out
