@@ -22,6 +22,7 @@ import numpy as np
 from pbf_core import jobfile, rtc5
 from pbf_core.geometry import make_part
 from pbf_core.scanpath import part_grid, plan_layer, ScanParams
+from pbf_core.silc import grids_match
 from pbf_interfaces.msg import LayerDone, LayerJob, PowerTable
 from pbf_tools.conversions import float32_field, grid_from_msg, grid_to_msg
 from pbf_tools.noderun import run_node
@@ -122,7 +123,7 @@ class ScannerBridge(Node):
                         f'layer {self.next_layer}')
             return None
         grid = grid_from_msg(msg.grid)
-        if not grid.same_as(self.grid):
+        if not grids_match(grid, self.grid):
             log.error(f'power table for layer {msg.layer} rejected: grid {grid} is not the '
                       f'plan grid {self.grid}')
             return None

@@ -33,7 +33,10 @@ def run_node(name: str, make_node: Callable[[], Node], args: Optional[List[str]]
         node = make_node()
         ex = (executor or SingleThreadedExecutor)()
         ex.add_node(node)
-        ex.spin()
+        # spin_once in a loop, never spin(): rclpy 7.1.6's EventsExecutor.spin() delivers no
+        # messages and ignores SIGINT/SIGTERM (measured here); spin_once(timeout) does both.
+        while rclpy.ok():
+            ex.spin_once(timeout_sec=0.2)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except ValueError as exc:

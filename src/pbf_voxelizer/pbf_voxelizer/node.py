@@ -66,7 +66,7 @@ class Voxelizer(Node):
         self.pending: Dict[int, List[MeltPoolFrame]] = {}
         self.num_pending = 0
         self.late = 0
-        self.timers = {}
+        self.grace_timers = {}
         self.pub = self.create_publisher(VoxelMap, 'pbf/voxel_map', qos.LATCHED)
         self.create_subscription(LayerJob, 'pbf/job', self.on_job, qos.LATCHED_SUB)
         self.create_subscription(MeltPoolFrame, 'pbf/melt_pool', self.on_frame, qos.FRAMES)
@@ -171,13 +171,13 @@ class Voxelizer(Node):
             return
         if acc.complete:
             self.finish(layer)
-        elif layer not in self.timers:
-            self.timers[layer] = self.create_timer(self.values['grace_period'],
+        elif layer not in self.grace_timers:
+            self.grace_timers[layer] = self.create_timer(self.values['grace_period'],
                                                    lambda: self.finish(layer))
 
     def finish(self, layer: int) -> None:
         """Compute, save and publish the map of ``layer`` (once)."""
-        timer = self.timers.pop(layer, None)
+        timer = self.grace_timers.pop(layer, None)
         if timer is not None:
             timer.cancel()
             self.destroy_timer(timer)

@@ -1,0 +1,203 @@
+"""Simulated PBF plant node: runs each ``/pbf/job`` and publishes its melt-pool frames.
+
+For every LayerJob the node reads the job file the bridge wrote, checks its SHA-256, reads
+it with the strict reader and the laser's power range, and runs it through
+:func:`pbf_core.plant.simulate_layer` (the core thermal model plus the melt-pool camera of
+:mod:`pbf_core.render`). It then publishes every frame on ``/pbf/melt_pool`` (paced at the
+sample rate with ``realtime``, else as fast as the subscribers take them) and a LayerDone.
+A job it must not run (missing or corrupt file, SHA-256 mismatch, rejected by the strict
+reader, a power outside the laser's range, a layer already run) is logged with one error
+line and skipped; the node keeps serving the next job.
+"""
+
+from dataclasses import replace
+import hashlib
+from pathlib import Path
+import time
+from typing import Optional
+
+import numpy as np
+from pbf_core import jobfile, plant
+from pbf_core.geometry import make_part
+from pbf_core.render import FrameRenderer, NoiseModel
+from pbf_core.thermal import STEEL
+from pbf_interfaces.msg import LayerDone, LayerJob, MeltPoolFrame
+from pbf_tools.conversions import frame_msg
+from pbf_tools.noderun import run_node
+from pbf_tools.params import declare, Param
+from rclpy.node import Node
+from rclpy.time import Time
+
+from . import qos
+
+MATERIALS = {'steel': STEEL}
+
+
+def _part_check(value: str) -> Optional[str]:
+    if value in ('prism', 'half_ellipsoid') or Path(value).is_file():
+        return None
+    return f'part must be prism, half_ellipsoid or an existing STL file, got {value!r}'
+
+
+PARAMS = (
+    Param('part', 'prism', 'part being built (its sections give the solid/powder mask): '
+          'prism, half_ellipsoid or an STL file', check=_part_check, read_only=True),
+    Param('layer_thickness', 0.04, 'layer thickness [mm]', 0.001, 1.0, read_only=True),
+    Param('material', 'steel', 'solid material of the thermal model', choices=tuple(MATERIALS),
+          read_only=True),
+    Param('absorptivity', 0.35, 'absorbed fraction of the laser power', 0.01, 1.0,
+          read_only=True),
+    Param('mesh_size', 0.1, 'lateral element size of the thermal model [mm]', 0.01, 1.0,
+          read_only=True),
+    Param('window_layers', 25, 'layers in the thermal window (L; 25 x 40 um = 1 mm)', 1, 400,
+          read_only=True),
+    Param('margin', 0.3, 'window margin around the part footprint [mm]', 0.0, 10.0,
+          read_only=True),
+    Param('mask_kind', 'point', 'laser mask of the thermal model',
+          choices=plant.MASK_KINDS, read_only=True),
+    Param('recoat_time', 0.0, 'cooling time between layers [s]; 0 = ambient at every new '
+          'layer (Assumption 2)', 0.0, 3600.0, read_only=True),
+    Param('noise_level', 1.0, 'scale of the camera noise (read, shot, jitter, spatter); '
+          '0 = noise-free frames', 0.0, 10.0, read_only=True),
+    Param('seed', 0, 'noise seed (frames of layer l use the seed (seed, l))', 0, 2 ** 31 - 1,
+          read_only=True),
+    Param('realtime', False, 'pace frames at the sample rate (false: as fast as possible)'),
+    Param('min_power', 0.0, "laser's lowest power; jobs below it are refused [W]", 0.0,
+          10000.0, read_only=True),
+    Param('max_power', 400.0, "laser's highest power; jobs above it are refused [W]", 0.0,
+          10000.0, read_only=True),
+    Param('wait_for_subscribers', 0, 'frame subscribers to wait for before running a job',
+          0, 100),
+    Param('wait_timeout', 30.0, 'longest wait for those subscribers [s]', 0.0, 3600.0),
+)
+
+
+def _noise(level: float) -> NoiseModel:
+    """Return the default camera noise scaled by ``level`` (0: off)."""
+    if level == 0:
+        return NoiseModel.off()
+    base = NoiseModel()
+    return replace(base, read_noise=base.read_noise * level,
+                   power_jitter=base.power_jitter * level,
+                   position_jitter=base.position_jitter * level,
+                   spatter_rate=min(1.0, base.spatter_rate * level))
+
+
+class SimPlant(Node):
+    """Runs job files through the simulated plant."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__('sim_plant', **kwargs)
+        self.values = v = declare(self, PARAMS)
+        self.part = make_part(v['part'], layer_thickness=v['layer_thickness'])
+        base = plant.PlantConfig()
+        self.config = replace(
+            base, mesh_size=v['mesh_size'], window_layers=v['window_layers'],
+            margin=v['margin'], material=MATERIALS[v['material']],
+            absorptivity=v['absorptivity'], mask_kind=v['mask_kind'],
+            recoat_time=v['recoat_time'] or None,
+            render=replace(base.render, noise=_noise(v['noise_level'])))
+        self.renderer = FrameRenderer(self.config.render)
+        self.state = plant.new_build(self.part, self.config)
+        self.last_result = None
+        self.run_layers = set()
+        self.frame_pub = self.create_publisher(MeltPoolFrame, 'pbf/melt_pool', qos.FRAMES)
+        self.done_pub = self.create_publisher(LayerDone, 'pbf/layer_done', qos.LATCHED)
+        self.create_subscription(LayerJob, 'pbf/job', self.on_job, qos.LATCHED_SUB)
+        self.get_logger().info(
+            f'{self.part.name}: window {self.state.shape} elements of {v["mesh_size"]} mm x '
+            f'{v["layer_thickness"]} mm, noise level {v["noise_level"]}, seed {v["seed"]}')
+
+    def load(self, msg: LayerJob) -> Optional[jobfile.ScanJob]:
+        """Return the job to run, or None with one error line."""
+        v = self.values
+        log = self.get_logger()
+        if msg.layer in self.run_layers:
+            log.error(f'job for layer {msg.layer} refused: that layer was already run')
+            return None
+        path = Path(msg.job_path)
+        try:
+            data = path.read_bytes()
+        except OSError as exc:
+            log.error(f'job for layer {msg.layer} refused: cannot read {path}: {exc}')
+            return None
+        sha = hashlib.sha256(data).hexdigest()
+        if sha != msg.sha256:
+            log.error(f'job for layer {msg.layer} refused: SHA-256 of {path} is {sha}, the '
+                      f'LayerJob says {msg.sha256 or "(empty)"}')
+            return None
+        try:
+            job = jobfile.read_job(data, strict=True,
+                                   power_range=(v['min_power'], v['max_power']))
+        except jobfile.JobFileError as exc:
+            log.error(f'job for layer {msg.layer} refused: {path}: {exc}')
+            return None
+        if job.layer_num != msg.layer:
+            log.error(f'job for layer {msg.layer} refused: {path} is for layer {job.layer_num}')
+            return None
+        return job
+
+    def wait_for_subscribers(self) -> None:
+        """Wait (bounded) until enough frame subscribers are matched."""
+        need = self.values['wait_for_subscribers']
+        deadline = time.monotonic() + self.values['wait_timeout']
+        while self.frame_pub.get_subscription_count() < need:
+            if time.monotonic() > deadline:
+                self.get_logger().warning(
+                    f'only {self.frame_pub.get_subscription_count()} of {need} frame '
+                    'subscribers after the wait; running anyway')
+                return
+            time.sleep(0.01)
+
+    def on_job(self, msg: LayerJob) -> None:
+        """Run one layer's job and publish its frames and LayerDone."""
+        job = self.load(msg)
+        if job is None:
+            return
+        self.wait_for_subscribers()
+        layer = int(msg.layer)
+        config = self.config
+        if abs(config.sample_rate - msg.sample_rate) > 1e-9:
+            config = self.config = replace(config, sample_rate=float(msg.sample_rate))
+        if self.state.layer != layer:
+            self.state = replace(self.state, layer=layer, x=np.zeros_like(self.state.x))
+        rng = np.random.default_rng([self.values['seed'], layer])
+        try:
+            result = plant.simulate_layer(job, self.state, config, rng, self.renderer)
+        except ValueError as exc:
+            self.get_logger().error(f'job for layer {layer} refused: {exc}')
+            return
+        self.run_layers.add(layer)
+        self.publish_layer(layer, result, msg.sha256, msg.sample_rate)
+        self.state = plant.recoat(self.state, result, config)
+
+    def publish_layer(self, layer: int, result, sha: str, sample_rate: float) -> None:
+        """Publish the frames of a simulated layer, then its LayerDone."""
+        t_pub = time.perf_counter()
+        realtime = self.values['realtime']
+        period = 1.0 / sample_rate
+        start = time.monotonic()
+        pos = result.positions
+        t0 = self.get_clock().now().nanoseconds
+        period_ns = int(round(1e9 * period))
+        for k in range(result.num_samples):
+            if realtime:
+                delay = start + (k + 1) * period - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+            self.frame_pub.publish(frame_msg(
+                layer, k, result.frames[k], pos[k + 1, 0], pos[k + 1, 1], result.powers[k],
+                stamp=Time(nanoseconds=t0 + (k + 1) * period_ns).to_msg()))
+        done = LayerDone(layer=layer, samples_sent=result.num_samples, job_sha256=sha)
+        done.header.stamp = self.get_clock().now().to_msg()
+        self.done_pub.publish(done)
+        t_pub = time.perf_counter() - t_pub
+        self.get_logger().info(
+            f'layer {layer}: {result.num_samples} frames, scan {result.scan_time:.3f} s, '
+            f'thermal {result.thermal_time:.3f} s, render {result.render_time:.3f} s, '
+            f'publish {t_pub:.3f} s (real-time factor {result.realtime_factor:.2f})')
+
+
+def main(args=None) -> None:
+    """Run the sim plant node."""
+    run_node('sim_plant_node', SimPlant, args)
