@@ -34,12 +34,36 @@ is solid where the part's section of layer ``l - (L - 1 - d)`` contains its cent
 plate, solid, below layer 0); powder is removed (``powder_mode='excluded'``: adiabatic part
 edges; loose powder conducts ~100 times less than the part).
 
-Calibration and gain (defaults, measured in ``test_plant.py`` / ``bench/bench_plant.py``)
----------------------------------------------------------------------------------------
-The camera exposure of :mod:`pbf_core.render` is calibrated with the interior background
-of this plant (:data:`pbf_core.render.NOMINAL_INTERIOR_BACKGROUND`), so that at 250 W,
-0.8 m/s the interior of the prism gives about 40 px. See :func:`simulate_layer` for the
-numbers.
+Why the background excludes the current track
+---------------------------------------------
+The mesh cannot resolve the melt pool (0.2 mm elements, a whole camera period of energy
+per deposit), and the sub-mesh Rosenthal source already holds the current track's own heat.
+By linearity the plant carries the core model's state as two parts, ``x = x_bg + x_trk``:
+``x_trk`` is the response to the track the frame is on (a track ends at a jump or a turn of
+more than 10 degrees; then ``x_trk`` is folded into ``x_bg``), ``x_bg`` the response to all
+earlier tracks. The renderer gets ``x_bg`` (value and gradient at the spot), so nothing is
+counted twice; ``LayerResult.state`` and ``spot_temperature`` are the full ``x``. This
+costs two model steps per frame.
+
+Calibration, gain, hot regions (defaults; measured, see ``test_plant.py``)
+----------------------------------------------------------------------------
+* The camera exposure is calibrated with the prism's interior background at the default
+  window (median 160 K, :data:`pbf_core.render.NOMINAL_INTERIOR_BACKGROUND`): interior
+  melt-pool area at 250 W, 0.8 m/s: 42.9 px (defaults), 41.2 px (0.2 mm, 12 layers);
+* local gain near 250 W with the background rising with power: 0.33 px/W (200-300 W,
+  short 3 mm tracks); at a fixed background the renderer alone gives 0.24 px/W;
+* prism, 0.5 mm voxels: edge voxels / interior (depth 3) = 1.33 (defaults) and 1.34
+  (coarse); the apex (rightmost ten tracks) 86 px against 41-43 px interior;
+* half ellipsoid, 67 degree rotation: the layer mean falls as the mean track length grows
+  (rank correlation <= -0.8 over layers 0-4 at the coarse mesh, asserted). The paper's
+  sentence "hotter on the longer paths" reads the other way; the plant follows the physics
+  and the issue's acceptance: shorter tracks give the previous track less time to cool.
+
+Cost: about 3.6 ms of thermal step per frame at the defaults (two steps of 5 explicit
+sub-steps over 56 x 56 x 25 elements), 0.1-0.2 ms of rendering: a real-time factor of
+~0.13 (``bench/bench_plant.py``). What limits it is the window's 25 uniform 40-um layers
+(the sub-step is set by ``dz``, the state size by ``L``); a graded mesh below the top
+layers in :mod:`pbf_core.thermal` would cut both.
 
 Units: mm, s, W, K (rise over ambient).
 """

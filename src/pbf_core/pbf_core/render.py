@@ -62,19 +62,21 @@ of :mod:`pbf_core.meltpool`) is 40 px at 250 W, 0.8 m/s with the interior
 background rise :data:`NOMINAL_INTERIOR_BACKGROUND` (the track-to-track heat the
 plant's thermal model gives in the prism interior). With the defaults below:
 
-* area at 250 W, 0.8 m/s, interior background: 40 px (the threshold isotherm is
-  a rise of about 3000 K: a point source overstates the peak temperature since
-  it has no latent heat, Marangoni flow or evaporation, so the threshold sits
-  well above the melting point; the melt-pool isotherm itself encloses ~120 px);
-* local gain at a *fixed* background, secant 200-300 W: about 0.25 px/W
-  (measured in ``test_render.py``); in the plant, where the background itself
-  rises with power, the gain is higher (see :mod:`pbf_core.plant`).
+* area at 250 W, 0.8 m/s, interior background (160 K): 40 px noise-free, 42 px mean
+  with the default noise and jitter (sd ~4 px). The threshold isotherm is a rise of
+  about 2140 K (2430 K absolute; saturation at 2830 K): a point source overstates the
+  peak temperature since it has no latent heat, Marangoni flow or evaporation, so the
+  threshold sits above the melting point; the melting isotherm encloses ~80 px;
+* local gain at a *fixed* background, 200-300 W: 0.22 px/W noise-free, 0.24 px/W for the
+  noisy mean (measured; ``test_render.py`` checks > 0.18). In the plant the background
+  itself rises with power (it is the model's field, linear in P), which gives the
+  plant's gain of about 0.3 px/W near 250 W (see :mod:`pbf_core.plant`).
 
-Constants and sources (316L stainless steel, properties averaged over
-300-1700 K; K. C. Mills, *Recommended values of thermophysical properties for
-selected commercial alloys*, 2002): conductivity 25 W/(m K), density 7600 kg/m^3,
-specific heat 550 J/(kg K), so alpha = 6.0e-6 m^2/s as in DESIGN.md section 9;
-absorptivity 0.4 (Trapp et al., Appl. Mater. Today 9, 2017, conduction mode);
+Constants and sources: the pool uses the thermal model's steel (the paper's Section IV,
+``pbf_core.thermal.STEEL``): conductivity 33.5 W/(m K), alpha = 6.0e-6 m^2/s (density
+7900 kg/m^3, specific heat 706.8 J/(kg K)), so the sub-mesh source and the mesh agree;
+absorptivity 0.35 for both (316L at 1.06 um in conduction mode is 0.3-0.5: Trapp et al.,
+Appl. Mater. Today 9, 2017);
 emissivity 0.35 at 0.9 um (liquid steel); camera after the Basler acA2000-165um
 (CMOSIS CMV2000: full well ~10.5 ke-, read noise ~13 e-, QE ~0.3 at 875 nm);
 optics NA 0.01, transmission 0.05 (beam splitter, filters). Ambient 293.15 K.
@@ -504,7 +506,7 @@ class FrameRenderer:
         """
         if self.config.orientation == 'scan':
             direction = 0.0
-        key = (round(float(velocity), 6), round(float(direction) % (2 * math.pi), 9),
+        key = (round(float(velocity), 3), round(float(direction) % (2 * math.pi), 4),
                float(offset[0]), float(offset[1]))
         ker = self._kernels.get(key)
         if ker is not None:
