@@ -29,9 +29,9 @@ the corner shared by pixels 31 and 32 in both axes). It is made in four steps.
    area goes as ``r0**1.5``, i.e. as ``P**1.5``, which gives a usable local gain.
    The Gaussian Eagar-Tsai (1983) source (``source='eagar_tsai'``) is offered:
    it removes the point singularity under the spot, which here lies inside the
-   saturated core, and flattens the temperature peak, which *lowers* the gain
-   (the area of a Gaussian cap grows only as ``log P``); it costs the same at run
-   time (the kernel is precomputed). ``G_v`` is averaged over each pixel
+   saturated core, and flattens the temperature peak, which is expected to lower the
+   gain (the area of a Gaussian cap grows only as ``log P``; not calibrated here); it
+   costs the same at run time (the kernel is precomputed). ``G_v`` is averaged over each pixel
    (``supersample`` x ``supersample`` points) and cached per (velocity, direction).
 
 2. **Emission in the camera band**: the spectral radiance of a grey body,
@@ -51,8 +51,8 @@ the corner shared by pixels 31 and 32 in both axes). It is made in four steps.
    the pool position (whole pixels; scanner jitter), and occasional spatter blobs
    (Gaussian spots of random size and brightness anywhere in the frame). Shot and
    read noise take a window of a standard-normal bank drawn once per renderer from
-   its own seeded generator, at an offset drawn from the caller's generator:
-   this is what keeps a frame near 30 us instead of 70 us.
+   its own seeded generator, at an offset drawn from the caller's generator: this saves
+   the ~40 us a fresh draw of 4096 normals costs (a frame takes ~70 us in all).
 
 Calibration. The only free constant of the chain is the exposure (equivalently
 the camera aperture, which the paper re-adjusts between its experiments). The
