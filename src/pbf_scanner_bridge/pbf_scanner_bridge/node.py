@@ -60,7 +60,7 @@ PARAMS = (
           read_only=True),
     Param('grid_margin', 1.0, 'margin of the voxel grid around the part footprint [mm]',
           0.0, 100.0, read_only=True),
-    Param('lookup', 'backward', 'power look-up P: one-step backward or forward',
+    Param('lookup', 'forward', 'power look-up P: one-step forward (Theorem 3) or backward',
           choices=jobfile.LOOKUP_MODES, read_only=True),
     Param('nominal_power', 250.0, 'nominal laser power [W]', 0.0, 10000.0, read_only=True),
     Param('min_power', 150.0, 'lowest power ever written [W]', 0.0, 10000.0, read_only=True),

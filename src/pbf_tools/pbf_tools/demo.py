@@ -191,6 +191,19 @@ class Monitor:
         self.node.create_subscription(PowerTable, '/pbf/power_table', self._on_table, qos)
         self.node.create_subscription(LayerDone, '/pbf/layer_done', self._on_done, qos)
 
+    def publishers(self) -> Dict[str, Any]:
+        """Create and return publishers of the replay inputs (job, frames, layer done)."""
+        from pbf_interfaces.msg import LayerDone, LayerJob, MeltPoolFrame
+
+        from .qos import LATCHED_QOS, STREAM_QOS
+        return {
+            '/pbf/job': self.node.create_publisher(LayerJob, '/pbf/job', LATCHED_QOS),
+            '/pbf/melt_pool': self.node.create_publisher(MeltPoolFrame, '/pbf/melt_pool',
+                                                         STREAM_QOS),
+            '/pbf/layer_done': self.node.create_publisher(LayerDone, '/pbf/layer_done',
+                                                          LATCHED_QOS),
+        }
+
     def _on_map(self, msg) -> None:
         if msg.layer not in self.maps:
             self.new_maps.append(msg.layer)

@@ -36,8 +36,8 @@ def add_scan_options(p: argparse.ArgumentParser) -> None:
                    help='camera clock over jumps (carry)')
     p.add_argument('--voxel-size', type=float, default=0.5, help='[mm] (0.5)')
     p.add_argument('--grid-margin', type=float, default=1.0, help='[mm] (1.0)')
-    p.add_argument('--lookup', choices=('backward', 'forward'), default='backward',
-                   help='power look-up P (backward)')
+    p.add_argument('--lookup', choices=('backward', 'forward'), default='forward',
+                   help='power look-up P (forward, as Theorem 3)')
     p.add_argument('--nominal-power', type=float, default=250.0, help='[W] (250)')
     p.add_argument('--min-power', type=float, default=150.0, help='[W] (150)')
     p.add_argument('--max-power', type=float, default=350.0, help='[W] (350)')
