@@ -184,7 +184,7 @@ def make_typestore(msgtypes: Iterable[str] = ()) -> Any:
         try:
             store.register(get_types_from_msg(text, msgtype))
         except Exception as exc:  # rosbags raises several parser errors
-            raise BagError(f"cannot parse {path}: {exc}") from None
+            raise BagError(f'cannot parse {path}: {exc}') from None
         pending.extend(_referenced_types(text, msgtype.split('/')[0]))
     return store
 
@@ -278,6 +278,8 @@ def record(
     include_hidden: bool = False,
     discovery_period: float = 0.1,
     on_subscribed: Optional[Callable[[str, str], None]] = None,
+    on_message: Optional[Callable[[str], None]] = None,
+    drain_timeout: float = 2.0,
 ) -> RecordResult:
     """Record topics into a new rosbag2 MCAP bag until ``stop_event`` is set.
 
@@ -310,6 +312,11 @@ def record(
         Graph polling period in seconds.
     on_subscribed : callable, optional
         Called as ``on_subscribed(topic, msgtype)`` once each topic is subscribed.
+    on_message : callable, optional
+        Called as ``on_message(topic)`` after each received message (executor thread).
+    drain_timeout : float
+        After ``stop_event``, keep dispatching messages that already arrived until none
+        came for three short spins, at most this many seconds.
 
     Returns
     -------
@@ -338,6 +345,7 @@ def record(
     node = None
     executor = None
     subscriptions = {}
+    received = [0]
     try:
         if own_context:
             context = Context()
@@ -376,8 +384,15 @@ def record(
                 put = thread.put
                 clock = time.time_ns
 
-                def callback(data: bytes, _topic: str = name) -> None:
-                    put(_topic, clock(), data)
+                if on_message is None:
+                    def callback(data: bytes, _topic: str = name) -> None:
+                        received[0] += 1
+                        put(_topic, clock(), data)
+                else:
+                    def callback(data: bytes, _topic: str = name) -> None:
+                        received[0] += 1
+                        put(_topic, clock(), data)
+                        on_message(_topic)
 
                 subscriptions[name] = node.create_subscription(
                     cls, name, callback, profile, raw=True)
@@ -391,6 +406,13 @@ def record(
                 discover()
                 next_discovery = now + discovery_period
             executor.spin_once(timeout_sec=min(discovery_period, 0.05))
+        # Drain what already reached the subscriptions (bounded by drain_timeout).
+        deadline = time.monotonic() + drain_timeout
+        quiet = 0
+        while context.ok() and quiet < 3 and time.monotonic() < deadline:
+            before = received[0]
+            executor.spin_once(timeout_sec=0.02)
+            quiet = quiet + 1 if received[0] == before else 0
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
@@ -763,7 +785,7 @@ def play(
                                  start_parameter_services=False)
         pubs = {topic: node.create_publisher(cls, topic, profile)
                 for topic, (cls, profile) in classes.items()}
-        result.counts = {topic: 0 for topic in pubs}
+        result.counts = dict.fromkeys(pubs, 0)
         if wait_for_subscribers > 0 and pubs:
             deadline = time.monotonic() + wait_for_subscribers
             while time.monotonic() < deadline and not stop_event.is_set():

@@ -5,22 +5,22 @@ import math
 import os
 import shutil
 import signal
+import threading
 import time
 
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 import numpy as np
+from pbf_tools import bag
+from pbf_tools import qos
+from pbf_tools.ros2cli.peers import sample_messages
+from pbf_tools.ros2cli.testing import domain_id_for, popen_ros2, run_ros2
 import pytest
 import rclpy
 from rclpy.context import Context
 from rclpy.duration import Duration
 from rclpy.experimental import EventsExecutor
 from rclpy.serialization import serialize_message
-
-from pbf_tools import bag
-from pbf_tools import qos
-from pbf_tools.ros2cli.peers import sample_messages
-from pbf_tools.ros2cli.testing import domain_id_for, popen_ros2, run_ros2
 
 N_FRAMES = 2000
 RATE_HZ = 2000.0
@@ -80,9 +80,14 @@ def _stop(proc, sig=signal.SIGINT, timeout=30):
 def test_record_play_roundtrip(ros, tmp_path):
     domain, node, executor = ros
     samples = sample_messages()
-    frame_pub = node.create_publisher(type(samples['MeltPoolFrame']), FRAME_TOPIC,
-                                      qos.STREAM_QOS)
-    map_pub = node.create_publisher(type(samples['VoxelMap']), MAP_TOPIC, qos.LATCHED_QOS)
+    # The recorded publishers live in their own context, shut down before the playback so
+    # that the only latched VoxelMap the subscribers see then is the player's.
+    pub_context = Context()
+    rclpy.init(context=pub_context, domain_id=domain)
+    pub_node = rclpy.create_node('bag_test_publisher', context=pub_context)
+    frame_pub = pub_node.create_publisher(
+        type(samples['MeltPoolFrame']), FRAME_TOPIC, qos.STREAM_QOS)
+    map_pub = pub_node.create_publisher(type(samples['VoxelMap']), MAP_TOPIC, qos.LATCHED_QOS)
     map_bytes = serialize_message(samples['VoxelMap'])
     map_pub.publish(map_bytes)  # latched before the recorder exists
     bag_dir = str(tmp_path / 'run_bag')
@@ -105,12 +110,14 @@ def test_record_play_roundtrip(ros, tmp_path):
         assert frame_pub.wait_for_all_acked(Duration(seconds=20))
     finally:
         out, err = _stop(rec)
+        pub_node.destroy_node()
+        pub_context.try_shutdown()
     assert rec.returncode == 0, err
     assert 'Traceback' not in err
     assert publish_time < 1.5
 
     # --- the bag, read back with pbf_tools.bag
-    frames = [m for m in bag.read_messages(bag_dir, [FRAME_TOPIC])]
+    frames = list(bag.read_messages(bag_dir, [FRAME_TOPIC]))
     assert len(frames) == N_FRAMES
     assert [m.data for m in frames] == sent
     maps = list(bag.read_messages(bag_dir, [MAP_TOPIC]))
@@ -153,8 +160,6 @@ def test_record_play_roundtrip(ros, tmp_path):
                              qos.STREAM_QOS, raw=True)
     node.create_subscription(type(samples['VoxelMap']), MAP_TOPIC, got_map.append,
                              qos.LATCHED_QOS, raw=True)
-    node.destroy_publisher(frame_pub)
-    node.destroy_publisher(map_pub)
     player = popen_ros2('bag', 'play', bag_dir, '--wait-for-subscribers', '30',
                         domain_id=domain)
     try:
@@ -173,25 +178,19 @@ def test_play_truncated_and_missing_bag(ros, tmp_path):
     domain, node, executor = ros
     samples = sample_messages()
     bag_dir = str(tmp_path / 'small')
-    stop = __import__('threading').Event()
-    # a small bag through the API: a recorder thread and a latched publisher
-    import threading
+    stop = threading.Event()
+    # a small bag through the API: a recorder thread and a latched publisher; the recorder
+    # stops itself once it has the message
     pub = node.create_publisher(type(samples['VoxelMap']), MAP_TOPIC, qos.LATCHED_QOS)
     pub.publish(samples['VoxelMap'])
     result = {}
     t = threading.Thread(target=lambda: result.setdefault('r', bag.record(
         [MAP_TOPIC], bag_dir, stop, domain_id=domain, compression='none',
-        on_subscribed=lambda *_: None)))
+        on_message=lambda _topic: stop.set())))
     t.start()
-    assert _spin_until(executor, lambda: pub.get_subscription_count() > 0, 40)
-    deadline = time.monotonic() + 20
-    while time.monotonic() < deadline and not stop.is_set():
-        if os.path.getsize(os.path.join(bag_dir, 'small.mcap')) > 0:
-            break
-        executor.spin_once(timeout_sec=0.05)
-    assert pub.wait_for_all_acked(Duration(seconds=20))
-    stop.set()
+    assert stop.wait(40), 'recorder got no message'
     t.join(timeout=30)
+    assert not t.is_alive()
     assert result['r'].counts == {MAP_TOPIC: 1}
     truncated = str(tmp_path / 'truncated')
     shutil.copytree(bag_dir, truncated)

@@ -3,15 +3,14 @@
 
 import threading
 
-import pytest
-import rclpy
-from rclpy.context import Context
-import yaml
-
 from pbf_tools import qos
 from pbf_tools.msgyaml import message_to_ordereddict, message_to_yaml
 from pbf_tools.ros2cli.peers import sample_messages
 from pbf_tools.ros2cli.testing import domain_id_for, plain, run_ros2, same
+import pytest
+import rclpy
+from rclpy.context import Context
+import yaml
 
 
 @pytest.fixture(scope='module')

@@ -3,12 +3,11 @@
 
 import math
 
-import pytest
-import yaml
-
 from pbf_tools.msgyaml import message_to_ordereddict
 from pbf_tools.ros2cli.peers import sample_messages, TYPES
 from pbf_tools.ros2cli.testing import domain_id_for, plain, popen_ros2, run_ros2, same
+import pytest
+import yaml
 
 
 @pytest.fixture

@@ -22,8 +22,8 @@ def add_parser(commands: Any) -> None:
 
     top = commands.add_parser('bag', help='Various rosbag related sub-commands')
     top.set_defaults(_parser=top)
-    verbs = top.add_subparsers(dest='verb', metavar='Call `ros2 bag <command> -h` for more '
-                                                   'detailed usage.')
+    verbs = top.add_subparsers(
+        dest='verb', metavar='Call `ros2 bag <command> -h` for more detailed usage.')
 
     p = verbs.add_parser('record', help='Record ROS data to a bag')
     p.add_argument('topics', nargs='*', help='List of topics to record')

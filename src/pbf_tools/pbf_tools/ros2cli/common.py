@@ -216,7 +216,7 @@ def wait_until(predicate: Callable[[], bool], timeout: float, period: float = 0.
 
 
 def hidden(name: str) -> bool:
-    """Tell whether a topic or node name is hidden (a token starting with ``_``).
+    """Return True for a hidden topic or node name (a token starting with ``_``).
 
     Parameters
     ----------
@@ -232,7 +232,7 @@ def hidden(name: str) -> bool:
 
 
 def settle_graph(node: Any, timeout: float, settle: float = 0.3) -> None:
-    """Wait for discovery: until the graph changed and then stayed unchanged for ``settle``.
+    """Wait for discovery: until another node is seen and the graph then stays unchanged.
 
     Discovery of remote participants takes up to a few seconds on some hosts; without a
     ros2 daemon this is the bounded wait ``--spin-time`` controls.
@@ -242,22 +242,25 @@ def settle_graph(node: Any, timeout: float, settle: float = 0.3) -> None:
     node : rclpy.node.Node
         The command's node.
     timeout : float
-        Upper bound in seconds (the whole wait when nothing else is in the graph).
+        Upper bound in seconds (the whole wait when no other node is in the graph).
     settle : float
         Quiet time after the last change, in seconds.
     """
+    me = (node.get_name(), node.get_namespace())
+
     def snapshot() -> Tuple[Any, Any]:
         return (sorted((n, tuple(t)) for n, t in node.get_topic_names_and_types()),
                 sorted(node.get_node_names_and_namespaces()))
 
     deadline = time.monotonic() + timeout
     last = snapshot()
-    changed_at = None
+    changed_at = time.monotonic()
     while time.monotonic() < deadline:
         time.sleep(0.02)
         now = snapshot()
         if now != last:
             last = now
             changed_at = time.monotonic()
-        elif changed_at is not None and time.monotonic() - changed_at >= settle:
+        others = [n for n in now[1] if tuple(n) != me]
+        if others and time.monotonic() - changed_at >= settle:
             return

@@ -25,8 +25,8 @@ def add_parser(commands: Any) -> None:
     """
     top = commands.add_parser('interface', help='Show information about ROS interfaces')
     top.set_defaults(_parser=top)
-    verbs = top.add_subparsers(dest='verb', metavar='Call `ros2 interface <command> -h` for '
-                                                   'more detailed usage.')
+    verbs = top.add_subparsers(
+        dest='verb', metavar='Call `ros2 interface <command> -h` for more detailed usage.')
     p = verbs.add_parser('show', help='Output the interface definition')
     group = p.add_mutually_exclusive_group()
     group.add_argument('--all-comments', action='store_true',

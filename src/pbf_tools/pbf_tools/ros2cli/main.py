@@ -13,14 +13,14 @@ DESCRIPTION = (
     'PyPI wheels only (no ros2cli, launch or rosbag2). Where a real ROS 2 Jazzy is\n'
     'installed, its own ros2 command is used instead. Arguments follow ros2cli.')
 
-EPILOG = '''Commands:
+EPILOG = """Commands:
   run        Run a package specific executable
   topic      Various topic related sub-commands (list, echo, hz, info, type)
   node       Various node related sub-commands (list)
   interface  Show information about ROS interfaces (show)
   bag        Various rosbag related sub-commands (record, play, info), MCAP storage
 
-  Call `ros2 <command> -h` for more detailed usage.'''
+  Call `ros2 <command> -h` for more detailed usage."""
 
 
 class _Parser(argparse.ArgumentParser):

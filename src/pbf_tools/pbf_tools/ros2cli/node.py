@@ -17,8 +17,8 @@ def add_parser(commands: Any) -> None:
     """
     top = commands.add_parser('node', help='Various node related sub-commands')
     top.set_defaults(_parser=top)
-    verbs = top.add_subparsers(dest='verb', metavar='Call `ros2 node <command> -h` for more '
-                                                   'detailed usage.')
+    verbs = top.add_subparsers(
+        dest='verb', metavar='Call `ros2 node <command> -h` for more detailed usage.')
     p = verbs.add_parser('list', help='Output a list of available nodes')
     p.add_argument('-a', '--all', action='store_true', help='Display all nodes even hidden ones')
     p.add_argument('-c', '--count-nodes', action='store_true',

@@ -74,9 +74,8 @@ def list_executables(package: str) -> List[str]:
     d = os.path.join(package_prefix(package), 'lib', package)
     if not os.path.isdir(d):
         return []
-    return sorted(n for n in os.listdir(d)
-                  if os.path.isfile(os.path.join(d, n)) and os.access(os.path.join(d, n),
-                                                                     os.X_OK))
+    paths = ((n, os.path.join(d, n)) for n in os.listdir(d))
+    return sorted(n for n, p in paths if os.path.isfile(p) and os.access(p, os.X_OK))
 
 
 def main(args: argparse.Namespace) -> int:

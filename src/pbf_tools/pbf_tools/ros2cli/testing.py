@@ -6,8 +6,8 @@ import os
 import shutil
 import subprocess
 import sys
-import zlib
 from typing import Any, Dict, List, Optional
+import zlib
 
 
 def domain_id_for(name: str) -> int:

@@ -8,7 +8,7 @@ import time
 from typing import Any, Callable, List, Optional
 
 from pbf_tools.ros2cli.common import (
-    CliError, cli_node, get_message_class, hidden, settle_graph)
+    cli_node, CliError, get_message_class, hidden, settle_graph)
 
 DEFAULT_SPIN_TIME = 3.0
 DEFAULT_TYPE_WAIT = 4.0
@@ -34,8 +34,8 @@ def add_parser(commands: Any) -> None:
 
     top = commands.add_parser('topic', help='Various topic related sub-commands')
     top.set_defaults(_parser=top)
-    verbs = top.add_subparsers(dest='verb', metavar='Call `ros2 topic <command> -h` for '
-                                                   'more detailed usage.')
+    verbs = top.add_subparsers(
+        dest='verb', metavar='Call `ros2 topic <command> -h` for more detailed usage.')
 
     p = verbs.add_parser('list', help='Output a list of available topics')
     p.add_argument('-t', '--show-types', action='store_true',
@@ -108,7 +108,7 @@ def add_parser(commands: Any) -> None:
     _spin_time_arg(p, DEFAULT_SPIN_TIME)
     p.set_defaults(func=info_main)
 
-    p = verbs.add_parser('type', help='Print a topic\'s type')
+    p = verbs.add_parser('type', help="Print a topic's type")
     p.add_argument('topic_name', help="Name of the ROS topic to get type (e.g. '/chatter')")
     _spin_time_arg(p, DEFAULT_SPIN_TIME)
     p.set_defaults(func=type_main)
@@ -177,6 +177,7 @@ def info_main(args: argparse.Namespace) -> int:
         types = _topic_types(node, topic, args.spin_time)
         if not types:
             raise CliError(f"Unknown topic '{topic}'")
+
         def named() -> bool:
             infos = (node.get_publishers_info_by_topic(topic)
                      + node.get_subscriptions_info_by_topic(topic))
