@@ -1,0 +1,344 @@
+# Copyright 2026 PBF spatial control developers
+# SPDX-License-Identifier: Apache-2.0
+"""Scanner bridge node in-process: unsafe power tables give safe jobs; atomic job files.
+
+Every test runs the node in a private rclpy Context on a ROS domain of its own (flock'ed by
+:func:`pbf_tools.procs.allocate_domain`) and talks to it over DDS from a peer node in the
+same SingleThreadedExecutor, with bounded ``spin_once`` loops. The written job is read back
+with the strict reader and compared with the job of the expected safe table.
+"""
+
+import hashlib
+import math
+import os
+from pathlib import Path
+import sys
+import time
+
+import numpy as np
+from pbf_core import jobfile
+from pbf_core.grid import VoxelGrid
+from pbf_core.scanpath import plan_layer
+from pbf_interfaces.msg import LayerDone, LayerJob, PowerTable
+from pbf_scanner_bridge import qos
+from pbf_scanner_bridge.node import ScannerBridge
+from pbf_tools.conversions import power_table_msg, to_float32_array
+from pbf_tools.procs import allocate_domain
+import pytest
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+from rclpy.signals import SignalHandlerOptions
+
+pytestmark = pytest.mark.ros
+
+NOMINAL, PMIN, PMAX, DMAX = 250.0, 150.0, 350.0, 25.0
+
+
+class LogRecorder:
+    """Stands in for a node's logger: records (level, message) and echoes it to stderr.
+
+    (Not forwarded: rclpy keys a logging call's severity and filters by its call site.)
+    """
+
+    def __init__(self, logger) -> None:
+        self.name = logger.name
+        self.lines = []
+
+    def _log(self, level, message, **kwargs):
+        self.lines.append((level, str(message)))
+        print(f'[{level.upper()}] [{self.name}]: {message}', file=sys.stderr)
+        return True
+
+    def debug(self, message, **kwargs):
+        return self._log('debug', message, **kwargs)
+
+    def info(self, message, **kwargs):
+        return self._log('info', message, **kwargs)
+
+    def warning(self, message, **kwargs):
+        return self._log('warning', message, **kwargs)
+
+    warn = warning
+
+    def error(self, message, **kwargs):
+        return self._log('error', message, **kwargs)
+
+    def fatal(self, message, **kwargs):
+        return self._log('fatal', message, **kwargs)
+
+    def find(self, level, text):
+        """Return the recorded messages of ``level`` that contain ``text``."""
+        return [m for lv, m in self.lines if lv == level and text in m]
+
+
+class Ros:
+    """A private context, an executor, and a peer node that feeds and watches the bridge."""
+
+    def __init__(self, domain_id: int) -> None:
+        self.context = Context()
+        rclpy.init(context=self.context, domain_id=domain_id,
+                   signal_handler_options=SignalHandlerOptions.NO)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.nodes = []
+        self.peer = rclpy.create_node('bridge_test_peer', context=self.context)
+        self.add(self.peer)
+        self.jobs = []
+        self.table_pub = self.peer.create_publisher(PowerTable, 'pbf/power_table', qos.LATCHED)
+        self.done_pub = self.peer.create_publisher(LayerDone, 'pbf/layer_done', qos.LATCHED)
+        self.peer.create_subscription(LayerJob, 'pbf/job', self.jobs.append, qos.LATCHED_SUB)
+
+    def add(self, node):
+        self.nodes.append(node)
+        self.executor.add_node(node)
+        return node
+
+    def spin_until(self, cond, timeout: float = 20.0) -> bool:
+        """Spin until ``cond()`` holds; False after ``timeout`` s."""
+        deadline = time.monotonic() + timeout
+        while not cond():
+            if time.monotonic() > deadline:
+                return False
+            self.executor.spin_once(timeout_sec=0.05)
+        return True
+
+    def job(self, layer: int, timeout: float = 20.0) -> LayerJob:
+        """Return the LayerJob of ``layer`` (waiting for it, bounded)."""
+        assert self.spin_until(lambda: any(j.layer == layer for j in self.jobs), timeout), \
+            f'no job for layer {layer}; got {[j.layer for j in self.jobs]}'
+        return [j for j in self.jobs if j.layer == layer][-1]
+
+    def close(self):
+        self.executor.shutdown(timeout_sec=1.0)
+        for node in self.nodes:
+            node.destroy_node()
+        self.context.try_shutdown()
+
+
+@pytest.fixture
+def ros(monkeypatch):
+    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    lock = allocate_domain()
+    r = Ros(lock.domain_id)
+    try:
+        yield r
+    finally:
+        r.close()
+        lock.release()
+
+
+def start_bridge(ros: Ros, job_dir: Path, **params):
+    """Start a bridge (prism, layers 0..5, no table timeout) and record its log."""
+    values = {'job_dir': str(job_dir), 'num_layers': 6, 'table_timeout': 0.0,
+              'nominal_power': NOMINAL, 'min_power': PMIN, 'max_power': PMAX,
+              'max_change': DMAX}
+    values.update(params)
+    node = ScannerBridge(context=ros.context, parameter_overrides=[
+        Parameter(k, value=v) for k, v in values.items()])
+    log = LogRecorder(node.get_logger())
+    node.get_logger = lambda: log
+    ros.add(node)
+    return node, log
+
+
+def table_msg(bridge: ScannerBridge, layer: int, power) -> PowerTable:
+    return power_table_msg(layer, bridge.grid, np.asarray(power, dtype=float), NOMINAL, PMIN,
+                           PMAX)
+
+
+def send(ros: Ros, log: LogRecorder, msg, expect=None, timeout: float = 20.0) -> None:
+    """Publish ``msg`` and spin until the bridge's log has a new line (or ``expect()``)."""
+    n = len(log.lines)
+    pub = ros.table_pub if isinstance(msg, PowerTable) else ros.done_pub
+    pub.publish(msg)
+    cond = expect or (lambda: len(log.lines) > n)
+    assert ros.spin_until(cond, timeout), f'the bridge did not react to {type(msg).__name__}'
+
+
+def read_back(job_msg: LayerJob):
+    """Check the file of a LayerJob (hash, strict read, layer) and return its job."""
+    data = Path(job_msg.job_path).read_bytes()
+    assert hashlib.sha256(data).hexdigest() == job_msg.sha256
+    # Strict, with the laser's range (jumps are 0 W); marks are checked against the bounds.
+    job = jobfile.read_job(data, strict=True, power_range=(0.0, PMAX))
+    assert job.layer_num == job_msg.layer
+    assert Path(job_msg.job_path).with_suffix('.rtc5').is_file()
+    return job, data
+
+
+def mark_powers(job) -> np.ndarray:
+    seg = job.segments()
+    return seg.power[~seg.jump]
+
+
+def expected_bytes(bridge: ScannerBridge, layer: int, table: np.ndarray) -> bytes:
+    """Return the job file the bridge must write for ``layer`` with the safe ``table``."""
+    plan = plan_layer(bridge.part, layer, bridge.scan, bridge.grid)
+    job = jobfile.build_job(plan, table, lookup=bridge.values['lookup'], nominal_power=NOMINAL,
+                            min_power=PMIN, max_power=PMAX,
+                            power_resolution=bridge.values['power_resolution'])
+    return jobfile.render_job(job)
+
+
+def part_voxels(bridge: ScannerBridge, layer: int, k: int) -> np.ndarray:
+    """Return ``k`` distinct voxels of the part with the most samples in ``layer``."""
+    plan = plan_layer(bridge.part, layer, bridge.scan, bridge.grid)
+    sizes = np.array([len(s) for s in plan.sample_sets])
+    return np.argsort(-sizes, kind='stable')[:k]
+
+
+def test_first_job_is_nominal(ros, tmp_path):
+    bridge, log = start_bridge(ros, tmp_path)
+    job, data = read_back(ros.job(0))
+    assert np.all(mark_powers(job) == NOMINAL)
+    assert data == expected_bytes(bridge, 0, np.full(bridge.grid.num_voxels, NOMINAL))
+    assert bridge.next_layer == 1
+
+
+def test_nan_inf_negative_out_of_range_replaced_and_rate_limited(ros, tmp_path):
+    bridge, log = start_bridge(ros, tmp_path)
+    ros.job(0)
+    n = bridge.grid.num_voxels
+    v = part_voxels(bridge, 1, 9)
+    power = np.full(n, 260.0)
+    power[v[0]] = math.nan          # nominal
+    power[v[1]] = math.inf          # last good
+    power[v[2]] = -math.inf         # last good
+    power[v[3]] = -10.0             # negative: last good
+    power[v[4]] = 1000.0            # above max_power: last good
+    power[v[5]] = 100.0             # below min_power: last good
+    power[v[6]] = 300.0             # +50 W: limited to +25
+    power[v[7]] = 190.0             # -60 W: limited to -25
+    power[v[8]] = 349.0             # +99 W: limited to +25
+    expected = np.full(n, 260.0)
+    expected[v[:6]] = NOMINAL
+    expected[v[6]] = NOMINAL + DMAX
+    expected[v[7]] = NOMINAL - DMAX
+    expected[v[8]] = NOMINAL + DMAX
+    send(ros, log, table_msg(bridge, 1, power), expect=lambda: bridge.next_layer == 2)
+    job, data = read_back(ros.job(1))
+    np.testing.assert_array_equal(bridge.last_good, expected)
+    # The file is exactly the job of the safe table ...
+    assert data == expected_bytes(bridge, 1, expected)
+    # ... so every marked piece is in range and within max_change of the previous layer,
+    # and the substituted and limited voxels really are in the job.
+    p = mark_powers(job)
+    assert p.min() >= PMIN and p.max() <= PMAX
+    assert np.all(np.abs(p - NOMINAL) <= DMAX + 1e-9)
+    assert set(np.round(p, 1)) == {225.0, 250.0, 260.0, 275.0}
+    assert log.find('warning', '5 powers that are inf, negative or outside [150.0, 350.0] W')
+    assert log.find('warning', '3 changes limited to 25.0 W')
+    assert not log.find('error', '')
+
+
+def test_max_change_holds_over_layers(ros, tmp_path):
+    bridge, log = start_bridge(ros, tmp_path)
+    previous = mark_powers(read_back(ros.job(0))[0])
+    for layer in range(1, 6):
+        send(ros, log, table_msg(bridge, layer, np.full(bridge.grid.num_voxels, PMAX)),
+             expect=lambda: bridge.next_layer == layer + 1)
+        p = mark_powers(read_back(ros.job(layer))[0])
+        assert np.all(p == min(PMAX, NOMINAL + DMAX * layer)), (layer, np.unique(p))
+        assert p.size == previous.size   # the prism's path is the same every layer
+        assert np.all(np.abs(p - previous) <= DMAX + 1e-9)
+        previous = p
+    assert len(log.find('warning', 'changes limited to 25.0 W')) == 3
+
+
+def test_wrong_grid_and_size_rejected_then_timeout_writes_last_good(ros, tmp_path):
+    bridge, log = start_bridge(ros, tmp_path, table_timeout=0.5)
+    ros.job(0)
+    n = bridge.grid.num_voxels
+    send(ros, log, table_msg(bridge, 1, np.full(n, 270.0)),
+         expect=lambda: bridge.next_layer == 2)
+    assert np.all(mark_powers(read_back(ros.job(1))[0]) == 270.0)
+
+    g = bridge.grid
+    shifted = VoxelGrid(g.origin_x + 0.5, g.origin_y, g.voxel_size, g.nx, g.ny)
+    wrong_grid = power_table_msg(2, shifted, np.full(n, 290.0), NOMINAL, PMIN, PMAX)
+    send(ros, log, wrong_grid)
+    assert log.find('error', 'power table for layer 2 rejected: grid')
+    wider = VoxelGrid(g.origin_x, g.origin_y, g.voxel_size, g.nx + 1, g.ny)
+    send(ros, log, power_table_msg(2, wider, np.full(wider.num_voxels, 290.0), NOMINAL, PMIN,
+                                   PMAX))
+    assert len(log.find('error', 'power table for layer 2 rejected: grid')) == 2
+    short = table_msg(bridge, 2, np.full(n, 290.0))
+    short.power = to_float32_array(np.full(n - 1, 290.0))
+    send(ros, log, short)
+    assert log.find('error', f'{n - 1} powers for {n} voxels')
+    assert bridge.next_layer == 2 and not any(j.layer == 2 for j in ros.jobs)
+
+    # The layer ends without a usable table: after table_timeout the job is written with
+    # the last good powers (270 W), and the log says so.
+    t0 = time.monotonic()
+    ros.done_pub.publish(LayerDone(layer=1, samples_sent=1))
+    job, _ = read_back(ros.job(2, timeout=10.0))
+    assert time.monotonic() - t0 >= 0.4
+    assert np.all(mark_powers(job) == 270.0)
+    assert log.find('info', 'layer 2: scan_2.xml')[0].endswith(
+        'no table within 0.5 s: last good powers)')
+
+
+def test_stale_and_early_tables_ignored(ros, tmp_path):
+    bridge, log = start_bridge(ros, tmp_path)
+    ros.job(0)
+    n = bridge.grid.num_voxels
+    send(ros, log, table_msg(bridge, 1, np.full(n, 270.0)),
+         expect=lambda: bridge.next_layer == 2)
+    old = Path(ros.job(1).job_path).read_bytes()
+    send(ros, log, table_msg(bridge, 1, np.full(n, 160.0)))
+    assert log.find('warning', 'power table for layer 1 ignored (stale)')
+    send(ros, log, table_msg(bridge, 4, np.full(n, 160.0)))
+    assert log.find('warning', 'power table for layer 4 ignored (early)')
+    assert bridge.next_layer == 2 and [j.layer for j in ros.jobs] == [0, 1]
+    assert Path(ros.job(1).job_path).read_bytes() == old
+    np.testing.assert_array_equal(bridge.last_good, 270.0)
+    send(ros, log, table_msg(bridge, 2, np.full(n, 280.0)),
+         expect=lambda: bridge.next_layer == 3)
+    assert np.all(mark_powers(read_back(ros.job(2))[0]) == 280.0)
+
+
+class Boom(OSError):
+    """The simulated crash."""
+
+
+def _fail_write(real):
+    def write(fd, data):
+        real(fd, bytes(data[:len(data) // 2]))   # half a chunk reaches the disk
+        raise Boom('disk gone mid-write')
+    return write
+
+
+def _fail(*args, **kwargs):
+    raise Boom('crash')
+
+
+@pytest.mark.parametrize('where', ['write', 'fsync', 'replace'])
+def test_crash_while_writing_keeps_old_file(ros, tmp_path, monkeypatch, where):
+    bridge, log = start_bridge(ros, tmp_path)
+    ros.job(0)
+    xml = tmp_path / 'scan_1.xml'
+    # scan_1.xml of an earlier run of the build (nominal powers).
+    jobfile.write_job(plan_layer(bridge.part, 1, bridge.scan, bridge.grid),
+                      np.full(bridge.grid.num_voxels, NOMINAL), xml)
+    old = xml.read_bytes()
+    before = sorted(p.name for p in tmp_path.iterdir())
+    n = bridge.grid.num_voxels
+    with monkeypatch.context() as m:
+        m.setattr(os, where, _fail_write(os.write) if where == 'write' else _fail)
+        ros.table_pub.publish(table_msg(bridge, 1, np.full(n, 270.0)))
+        with pytest.raises(Boom):
+            ros.spin_until(lambda: False, timeout=20.0)
+    # The node died while writing: the old file is intact, no temporary file is left, and
+    # no LayerJob went out for a file that was not written.
+    assert xml.read_bytes() == old
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
+    assert not list(tmp_path.glob('.*tmp'))
+    assert not any(j.layer == 1 for j in ros.jobs)
+    # Written without the fault, the same table gives the complete new file.
+    send(ros, log, table_msg(bridge, 1, np.full(n, 270.0)),
+         expect=lambda: bridge.next_layer == 2)
+    job, data = read_back(ros.job(1))
+    assert data != old and np.all(mark_powers(job) == 270.0)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(before + ['scan_1.rtc5'])
