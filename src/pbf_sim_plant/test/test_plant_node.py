@@ -1,0 +1,240 @@
+# Copyright 2026 PBF spatial control developers
+# SPDX-License-Identifier: Apache-2.0
+"""Sim plant node in-process: every bad job is refused with one error, the next one runs.
+
+The node runs in a private rclpy Context on a ROS domain of its own (flock'ed by
+:func:`pbf_tools.procs.allocate_domain`), with a cheap plant (0.2 mm mesh, 4-layer window).
+A peer node in the same SingleThreadedExecutor publishes LayerJobs and counts the frames and
+LayerDones; every wait is a bounded ``spin_once`` loop. Frames of one publisher arrive in
+order, so a bad job's frames, had there been any, would come before the valid job's.
+"""
+
+import hashlib
+from pathlib import Path
+import re
+import sys
+import time
+
+import numpy as np
+from pbf_core import jobfile
+from pbf_core.geometry import make_part
+from pbf_core.scanpath import part_grid, plan_layer, ScanParams
+from pbf_interfaces.msg import LayerDone, LayerJob, MeltPoolFrame
+from pbf_sim_plant import qos
+from pbf_sim_plant.node import SimPlant
+from pbf_tools.conversions import grid_to_msg
+from pbf_tools.procs import allocate_domain
+import pytest
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+from rclpy.signals import SignalHandlerOptions
+
+pytestmark = pytest.mark.ros
+
+PART = make_part('prism', layer_thickness=0.04)
+SCAN = ScanParams(voxel_size=0.5, grid_margin=1.0)
+GRID = part_grid(PART, 0.5, 1.0)
+
+
+class LogRecorder:
+    """Stands in for a node's logger: records (level, message) and echoes it to stderr.
+
+    (Not forwarded: rclpy keys a logging call's severity and filters by its call site.)
+    """
+
+    def __init__(self, logger) -> None:
+        self.name = logger.name
+        self.lines = []
+
+    def _log(self, level, message, **kwargs):
+        self.lines.append((level, str(message)))
+        print(f'[{level.upper()}] [{self.name}]: {message}', file=sys.stderr)
+        return True
+
+    def debug(self, message, **kwargs):
+        return self._log('debug', message, **kwargs)
+
+    def info(self, message, **kwargs):
+        return self._log('info', message, **kwargs)
+
+    def warning(self, message, **kwargs):
+        return self._log('warning', message, **kwargs)
+
+    warn = warning
+
+    def error(self, message, **kwargs):
+        return self._log('error', message, **kwargs)
+
+    def fatal(self, message, **kwargs):
+        return self._log('fatal', message, **kwargs)
+
+    def errors(self):
+        """Return the recorded error messages."""
+        return [m for lv, m in self.lines if lv in ('error', 'fatal')]
+
+
+class Harness:
+    """A private context with the plant and a peer that feeds jobs and counts its output."""
+
+    def __init__(self, domain_id: int) -> None:
+        self.context = Context()
+        rclpy.init(context=self.context, domain_id=domain_id,
+                   signal_handler_options=SignalHandlerOptions.NO)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.nodes = []
+        self.peer = self.add(rclpy.create_node('plant_test_peer', context=self.context))
+        self.frames = []
+        self.done = []
+        self.job_pub = self.peer.create_publisher(LayerJob, 'pbf/job', qos.LATCHED)
+        self.peer.create_subscription(
+            MeltPoolFrame, 'pbf/melt_pool',
+            lambda m: self.frames.append((m.layer, m.sample, m.image.width, m.image.height)),
+            qos.FRAMES)
+        self.peer.create_subscription(LayerDone, 'pbf/layer_done', self.done.append,
+                                      qos.LATCHED_SUB)
+        self.plant = self.add(SimPlant(context=self.context, parameter_overrides=[
+            Parameter('mesh_size', value=0.2), Parameter('window_layers', value=4),
+            Parameter('wait_for_subscribers', value=1), Parameter('wait_timeout', value=10.0)]))
+        self.log = LogRecorder(self.plant.get_logger())
+        self.plant.get_logger = lambda: self.log
+
+    def add(self, node):
+        self.nodes.append(node)
+        self.executor.add_node(node)
+        return node
+
+    def spin_until(self, cond, timeout: float = 30.0) -> bool:
+        """Spin until ``cond()`` holds; False after ``timeout`` s."""
+        deadline = time.monotonic() + timeout
+        while not cond():
+            if time.monotonic() > deadline:
+                return False
+            self.executor.spin_once(timeout_sec=0.05)
+        return True
+
+    def refused(self, msg: LayerJob) -> str:
+        """Publish a bad job; return the one error line the plant logs for it."""
+        n = len(self.log.errors())
+        self.job_pub.publish(msg)
+        assert self.spin_until(lambda: len(self.log.errors()) > n), 'the job was not refused'
+        errors = self.log.errors()[n:]
+        assert len(errors) == 1, errors
+        assert len(errors[0].splitlines()) == 1
+        return errors[0]
+
+    def runs(self, msg: LayerJob, num_samples: int) -> None:
+        """Publish a valid job; check its frames and LayerDone (and nothing else) arrive."""
+        f0, d0, e0 = len(self.frames), len(self.done), len(self.log.errors())
+        self.job_pub.publish(msg)
+        assert self.spin_until(lambda: len(self.done) > d0 and
+                               len(self.frames) - f0 >= num_samples, timeout=60.0), \
+            f'{len(self.frames) - f0} frames, {len(self.done) - d0} LayerDone'
+        # Frames published before the LayerDone are all in by now (one reliable writer per
+        # topic, but two topics): spin a little more to catch any extra frame.
+        self.spin_until(lambda: False, timeout=0.2)
+        frames = self.frames[f0:]
+        assert [f[:2] for f in frames] == [(msg.layer, k) for k in range(num_samples)]
+        assert all(f[2:] == (64, 64) for f in frames)
+        assert [(d.layer, d.samples_sent, d.job_sha256) for d in self.done[d0:]] == \
+            [(msg.layer, num_samples, msg.sha256)]
+        assert self.log.errors()[e0:] == []
+
+    def close(self):
+        self.executor.shutdown(timeout_sec=1.0)
+        for node in self.nodes:
+            node.destroy_node()
+        self.context.try_shutdown()
+
+
+@pytest.fixture
+def harness(monkeypatch):
+    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    lock = allocate_domain()
+    h = Harness(lock.domain_id)
+    try:
+        yield h
+    finally:
+        h.close()
+        lock.release()
+
+
+def write_job(directory: Path, layer: int, power: float = 250.0, max_power: float = 350.0,
+              name=None):
+    """Write the prism's job of ``layer`` at a constant power; return (LayerJob, N_t)."""
+    plan = plan_layer(PART, layer, SCAN, GRID)
+    path = directory / (name or f'scan_{layer}.xml')
+    sha = jobfile.write_job(plan, np.full(GRID.num_voxels, power), path, lookup='forward',
+                            nominal_power=min(power, 250.0), min_power=150.0,
+                            max_power=max_power)
+    return job_msg(layer, path, sha, plan.num_samples), plan.num_samples
+
+
+def job_msg(layer: int, path: Path, sha: str, num_samples: int) -> LayerJob:
+    return LayerJob(layer=layer, job_path=str(path), sha256=sha, num_samples=num_samples,
+                    sample_rate=2000.0, grid=grid_to_msg(GRID))
+
+
+def rewrite(msg: LayerJob, data: bytes, name: str) -> LayerJob:
+    """Write ``data`` beside the job of ``msg``; return a LayerJob with its right hash."""
+    path = Path(msg.job_path).with_name(name)
+    path.write_bytes(data)
+    return job_msg(msg.layer, path, hashlib.sha256(data).hexdigest(), msg.num_samples)
+
+
+def bad_job(kind: str, directory: Path, layer: int) -> (LayerJob, str):
+    """Return a LayerJob the plant must refuse, and a pattern its error line must match."""
+    good, _ = write_job(directory, layer, name=f'good_{kind}.xml')
+    data = Path(good.job_path).read_bytes()
+    if kind == 'missing':
+        msg = job_msg(layer, directory / 'nowhere.xml', good.sha256, good.num_samples)
+        return msg, 'cannot read'
+    if kind == 'garbage':
+        return rewrite(good, b'\x00\xffnot a job', 'garbage.xml'), 'not well-formed XML'
+    if kind == 'truncated':
+        return rewrite(good, data[:len(data) // 2], 'truncated.xml'), 'not well-formed XML'
+    if kind == 'sha_mismatch':
+        good.sha256 = hashlib.sha256(b'another file').hexdigest()
+        return good, 'SHA-256 of .* is [0-9a-f]{64}, the LayerJob says'
+    if kind == 'empty_sha':
+        good.sha256 = ''
+        return good, r'the LayerJob says \(empty\)'
+    if kind == 'strict':
+        n = int(re.search(rb'<NumSegments>(\d+)</NumSegments>', data).group(1))
+        bad = data.replace(b'<NumSegments>%d</NumSegments>' % n,
+                           b'<NumSegments>%d</NumSegments>' % (n + 1), 1)
+        return rewrite(good, bad, 'strict.xml'), 'NumSegments'
+    if kind == 'power_range':
+        msg, _ = write_job(directory, layer, power=450.0, max_power=500.0, name='hot.xml')
+        return msg, r'450(\.0)? W is outside the laser range \[0(\.0)?, 400(\.0)?\] W'
+    if kind == 'wrong_layer':
+        other, _ = write_job(directory, layer + 1, name='other_layer.xml')
+        other.layer = layer
+        return other, f'is for layer {layer + 1}'
+    raise AssertionError(kind)
+
+
+@pytest.mark.parametrize('kind', ['missing', 'garbage', 'truncated', 'sha_mismatch',
+                                  'empty_sha', 'strict', 'power_range', 'wrong_layer'])
+def test_bad_job_refused_then_next_job_runs(harness, tmp_path, kind):
+    msg, pattern = bad_job(kind, tmp_path, 1)
+    line = harness.refused(msg)
+    assert line.startswith('job for layer 1 refused: ')
+    assert re.search(pattern, line), line
+    assert harness.frames == [] and harness.done == []
+    assert harness.plant.run_layers == set()
+    good, n = write_job(tmp_path, 1)
+    harness.runs(good, n)
+
+
+def test_layer_already_run_refused_then_next_job_runs(harness, tmp_path):
+    job0, n0 = write_job(tmp_path, 0)
+    harness.runs(job0, n0)
+    frames = len(harness.frames)
+    line = harness.refused(job0)
+    assert line == 'job for layer 0 refused: that layer was already run'
+    assert len(harness.frames) == frames and len(harness.done) == 1
+    job1, n1 = write_job(tmp_path, 1)
+    harness.runs(job1, n1)
+    assert harness.plant.run_layers == {0, 1}
