@@ -173,7 +173,7 @@ class Voxelizer(Node):
             self.finish(layer)
         elif layer not in self.grace_timers:
             self.grace_timers[layer] = self.create_timer(self.values['grace_period'],
-                                                   lambda: self.finish(layer))
+                                                         lambda: self.finish(layer))
 
     def finish(self, layer: int) -> None:
         """Compute, save and publish the map of ``layer`` (once)."""
