@@ -281,3 +281,86 @@ def test_bad_mask_and_state_input():
         m.measurement_vectors(np.zeros((3, 2)), 'mean')
     with pytest.raises(ValueError, match="kind must be one of \\('ambient', 'none'\\)"):
         m.reset_operator('half')
+
+
+# ----------------------------------------------------------------------------- graded mesh
+
+GRADED = (0.32, 0.2, 0.12, 0.08, 0.04)  # 8, 5, 3, 2, 1 layers of 40 um, bottom first
+
+
+def test_graded_mesh_of_equal_cells_is_the_uniform_mesh():
+    rng = np.random.default_rng(5)
+    mask = rng.random((6, 5, 3)) > 0.3
+    mask[2, 2, :] = True
+    for mode in ('material', 'excluded'):
+        u = _model(mask=mask, powder_mode=mode)
+        g = _model(mask=mask, powder_mode=mode, thickness=(0.04, 0.04, 0.04))
+        assert g.substeps == u.substeps
+        np.testing.assert_allclose(g.capacity, u.capacity, rtol=1e-14)
+        np.testing.assert_allclose(g.G.toarray(), u.G.toarray(), rtol=1e-13, atol=1e-18)
+
+
+@pytest.mark.parametrize('scheme', ['explicit', 'implicit'])
+def test_graded_energy_conservation_and_positivity(scheme):
+    m = ThermalModel((5, 4, 5), (0.2, 0.2, 0.04), DT, mask=np.ones((5, 4), bool),
+                     bottom='adiabatic', scheme=scheme, thickness=GRADED)
+    assert m.min_substeps == 2                 # one thin layer on top: the limit is ~2x wider
+    x = m.step(np.zeros(m.num_states), m.laser_mask((0.5, 0.5)), 200.0)
+    e0 = 200.0 * DT
+    assert m.energy(x) == pytest.approx(e0, rel=1e-12)
+    for _ in range(3000):
+        x = m.step(x)
+    assert abs(m.energy(x) - e0) / e0 < 1e-9
+    assert x.min() >= -1e-15
+    assert np.ptp(x) < 1e-3 * x.max()          # equilibrated: the same T in thin and thick cells
+
+
+def test_graded_slab_slowest_mode_and_top_response_match_the_uniform_slab():
+    uni = ThermalModel((1, 1, 19), (0.1, 0.1, 0.04), DT)
+    gra = ThermalModel((1, 1, 5), (0.1, 0.1, 0.04), DT, thickness=GRADED)
+    rates = []
+    for m in (uni, gra):
+        x = np.ones(m.num_states)
+        for _ in range(400):
+            x = m.step(x)
+        e1 = m.energy(x)
+        for _ in range(10):
+            x = m.step(x)
+        rates.append(-math.log(m.energy(x) / e1) / (10 * DT))
+    depth = (19 + 0.5) * 0.04                   # both: substrate 0.78 mm below the top
+    ref = STEEL.diffusivity * (math.pi / (2 * depth)) ** 2
+    assert abs(rates[0] / ref - 1) < 0.02 and abs(rates[1] / ref - 1) < 0.03
+    # top temperature 1-10 ms after a pulse into the top cell: within 5 % of the uniform slab
+    tops = []
+    for m in (uni, gra):
+        x = m.step(np.zeros(m.num_states), np.ones(1), 100.0)
+        top = []
+        for _ in range(20):
+            x = m.step(x)
+            top.append(x[m.top_indices[0]])
+        tops.append(np.array(top))
+    np.testing.assert_allclose(tops[1], tops[0], rtol=0.05)
+
+
+@pytest.mark.parametrize('scheme, thickness', [('explicit', None), ('explicit', GRADED),
+                                               ('implicit', GRADED)])
+def test_step_sparse_is_step(scheme, thickness):
+    m = ThermalModel((5, 4, 5), (0.2, 0.2, 0.04), DT, scheme=scheme, thickness=thickness)
+    rng = np.random.default_rng(3)
+    x = rng.random(m.num_states)
+    cols = np.array([3, 7, 8])
+    w = np.array([0.25, 0.5, 0.25])
+    h = np.zeros(m.num_inputs)
+    h[cols] = w
+    work = np.empty((2, m.num_states))
+    x0 = x.copy()
+    y = m.step_sparse(x, cols, w, 180.0, work)
+    np.testing.assert_allclose(y, m.step(x, h, 180.0), rtol=1e-13)
+    np.testing.assert_allclose(m.step_sparse(x, work=work), m.step(x), rtol=1e-13)
+    np.testing.assert_array_equal(x, x0)       # the input is not modified
+
+
+def test_bad_thickness():
+    for bad in ((0.04, 0.04), (0.04, -1.0, 0.04), (0.04, math.nan, 0.04), 'abc'):
+        with pytest.raises(ValueError, match='thickness'):
+            _model(thickness=bad)
