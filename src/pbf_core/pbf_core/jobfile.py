@@ -614,7 +614,8 @@ def _read_styles(rd: _Reader, root, profiles: Dict[str, VelocityProfile]
             tid = rd.text(traveler, 'ID', required=False)[0] or ''
             sync = rd.number(traveler, 'SyncDelay', required=False, default=0.0)
             spot = rd.number(traveler, 'SpotSize', required=False, default=0.0)
-            if rd.power_range is not None and math.isfinite(power):
+            if rd.power_range is not None and math.isfinite(power) and power != 0.0:
+                # 0 W is laser off (a jump style), valid whatever the laser's range.
                 lo, hi = rd.power_range
                 if not lo <= power <= hi:
                     rd.error(traveler.find('Power'), f'of SegmentStyle {sid!r}: {power:g} W is '
@@ -729,7 +730,8 @@ def read_job(source: Union[str, os.PathLike, bytes], strict: bool = True,
         Raise :class:`JobFileError` if any error is found (default); otherwise return what
         could be read, with ``job.problems``.
     power_range : (float, float) or None
-        The laser's power range [W]; styles outside it are errors. None skips the check.
+        The laser's power range [W]; styles outside it are errors, except 0 W (laser
+        off, the jump style). None skips the check.
 
     Returns
     -------

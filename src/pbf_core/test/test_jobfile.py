@@ -218,3 +218,13 @@ def test_crash_while_writing_leaves_old_file(plans, tmp_path, monkeypatch):
     # And a successful write replaces the file completely.
     new_sha = jobfile.write_job(plan, _table(plan), path)
     assert jobfile.read_job(path).problems == [] and new_sha != old_sha
+
+
+def test_jump_style_is_valid_whatever_the_laser_range(plans):
+    # A machine whose laser runs 150-350 W still runs jumps: their style is 0 W (laser off).
+    good = _own_file(plans)
+    job = jobfile.read_job(good, power_range=(150.0, 350.0))
+    assert job.segment_styles[jobfile.JUMP_STYLE].power == 0.0
+    too_low = good.decode().replace('<Power>250.0</Power>', '<Power>100.0</Power>')
+    with pytest.raises(jobfile.JobFileError, match='outside the laser range'):
+        jobfile.read_job(too_low.encode(), power_range=(150.0, 350.0))

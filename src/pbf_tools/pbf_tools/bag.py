@@ -283,7 +283,7 @@ def record(
 ) -> RecordResult:
     """Record topics into a new rosbag2 MCAP bag until ``stop_event`` is set.
 
-    Topics are subscribed as soon as they appear in the graph (checked every
+    Topics are subscribed as soon as they have a publisher in the graph (checked every
     ``discovery_period``), with the profile :func:`pbf_tools.qos.adapt_to_publishers`
     derives from :data:`pbf_tools.qos.RECORD_QOS` and the publishers' offered QoS.
     The bag is closed (metadata.yaml written) however the function returns.
@@ -363,6 +363,11 @@ def record(
                     continue
                 if not (name in wanted or (all_topics and (include_hidden or not hidden(name)))):
                     continue
+                infos = node.get_publishers_info_by_topic(name)
+                if not infos:
+                    # As rosbag2: subscribe once a publisher exists, with a profile matching
+                    # it, so a latched (transient local) topic is recorded from its history.
+                    continue
                 msgtype = types[0]
                 try:
                     cls = get_message_class(msgtype)
@@ -377,7 +382,6 @@ def record(
                     for t in store.fielddefs:
                         if t not in thread.typestore.fielddefs:
                             thread.typestore.register({t: store.fielddefs[t]})
-                infos = node.get_publishers_info_by_topic(name)
                 offered = [i.qos_profile for i in infos]
                 profile = pbf_qos.adapt_to_publishers(pbf_qos.RECORD_QOS, offered)
                 thread.add_topic(name, msgtype, [pbf_qos.to_bag_qos(q) for q in offered])

@@ -51,7 +51,7 @@ DEFAULTS: Dict[str, Dict[str, Any]] = {
         'layers': 30,
         'control_start': 10,
         'open_loop': False,
-        'layer_timeout': 600.0,
+        'layer_timeout': 120.0,
     },
     # Values every node that declares them receives.
     'common': {
@@ -144,6 +144,10 @@ def node_parameters(params: Dict[str, Any], name: str, run_dir: Path) -> Dict[st
     elif name == 'scanner_bridge':
         values.update(job_dir=str(run_dir / 'jobs'))
     elif name == 'sim_plant':
+        # The plant's min/max_power are the laser's range (what a machine refuses to run),
+        # not the controller's limits of the common section.
+        values.pop('min_power', None)
+        values.pop('max_power', None)
         values.update(realtime=False, wait_for_subscribers=2)
     values.update(params.get(name) or {})
     return values
@@ -302,18 +306,16 @@ def run_demo(params: Dict[str, Any], run_dir: Path, out=sys.stdout) -> int:
               + f', ROS domain {domain.domain_id}, run directory {run_dir}', file=out)
         monitor = Monitor(domain.domain_id, run_dir / 'layers')
         group.start('recorder', ['ros2', 'bag', 'record', '-o', str(bag_dir)] + list(TOPICS))
-        need = dict.fromkeys(TOPICS, 1)
-        wait_graph(monitor, group, need, 60.0, interrupted)
         for name, cmd in commands:
+            if name == 'scanner_bridge':
+                # Everything listens before the first job goes out. The recorder subscribes
+                # to a topic once its publisher exists, so /pbf/job is recorded from the
+                # bridge's latched job and /pbf/melt_pool before the plant's first frame
+                # (the plant waits for two frame subscribers: recorder and voxelizer).
+                wait_graph(monitor, group, {'/pbf/voxel_map': 3, '/pbf/layer_done': 3,
+                                            '/pbf/power_table': 1, '/pbf/job': 2,
+                                            '/pbf/melt_pool': 2}, 60.0, interrupted)
             group.start(name, cmd)
-            if name == 'silc':
-                need['/pbf/voxel_map'] = 3       # recorder, monitor, SILC
-            elif name == 'voxelizer':
-                need['/pbf/melt_pool'] = 2       # recorder, voxelizer
-            elif name == 'sim_plant':
-                need['/pbf/job'] = 3             # recorder, voxelizer, plant
-            if name != 'scanner_bridge':
-                wait_graph(monitor, group, need, 60.0, interrupted)
         status = follow(monitor, group, num_layers, float(run['layer_timeout']), t0,
                         interrupted, out)
     except DemoError as exc:
@@ -360,6 +362,15 @@ def check_alive(group: ProcessGroup) -> None:
                         f'last lines of {dead.log_path}:\n{tail(dead.log_path)}')
 
 
+def logged_errors(log_dir: Path, per_log: int = 3) -> str:
+    """Return the last ERROR lines of every node log, prefixed by the node name."""
+    lines = []
+    for path in sorted(Path(log_dir).glob('*.log')):
+        errors = [ln for ln in path.read_text(errors='replace').splitlines() if 'ERROR' in ln]
+        lines += [f'{path.stem}: {ln}' for ln in errors[-per_log:]]
+    return '\n'.join(lines)
+
+
 def follow(monitor: Monitor, group: ProcessGroup, num_layers: int, layer_timeout: float,
            t0: float, interrupted: Dict[str, bool], out) -> int:
     """Follow the build until the table for ``num_layers`` is out; print progress."""
@@ -389,8 +400,9 @@ def follow(monitor: Monitor, group: ProcessGroup, num_layers: int, layer_timeout
         if (num_layers - 1) in monitor.maps and num_layers in monitor.tables:
             return 0
         if time.monotonic() - last_event > layer_timeout:
-            raise DemoError(f'no voxel map for {layer_timeout:.0f} s; see the logs in '
-                            f'{group.log_dir}')
+            raise DemoError(f'no voxel map for {layer_timeout:.0f} s; errors logged:\n'
+                            + (logged_errors(group.log_dir) or '(none)')
+                            + f'\nlogs in {group.log_dir}')
 
 
 def finish_run(run_dir: Path, out) -> None:
