@@ -31,6 +31,7 @@ from rclpy.time import Time
 from . import qos
 
 MATERIALS = {'steel': STEEL}
+_DEFAULT = plant.PlantConfig()
 
 
 def _part_check(value: str) -> Optional[str]:
@@ -45,15 +46,15 @@ PARAMS = (
     Param('layer_thickness', 0.04, 'layer thickness [mm]', 0.001, 1.0, read_only=True),
     Param('material', 'steel', 'solid material of the thermal model', choices=tuple(MATERIALS),
           read_only=True),
-    Param('absorptivity', 0.35, 'absorbed fraction of the laser power', 0.01, 1.0,
+    Param('absorptivity', _DEFAULT.absorptivity, 'absorbed fraction of the laser power', 0.01,
+          1.0, read_only=True),
+    Param('mesh_size', _DEFAULT.mesh_size, 'lateral element size of the thermal model [mm]',
+          0.01, 1.0, read_only=True),
+    Param('window_layers', _DEFAULT.window_layers, 'layers in the thermal window (L)', 1, 400,
           read_only=True),
-    Param('mesh_size', 0.1, 'lateral element size of the thermal model [mm]', 0.01, 1.0,
-          read_only=True),
-    Param('window_layers', 25, 'layers in the thermal window (L; 25 x 40 um = 1 mm)', 1, 400,
-          read_only=True),
-    Param('margin', 0.3, 'window margin around the part footprint [mm]', 0.0, 10.0,
-          read_only=True),
-    Param('mask_kind', 'point', 'laser mask of the thermal model',
+    Param('margin', _DEFAULT.margin, 'window margin around the part footprint [mm]', 0.0,
+          10.0, read_only=True),
+    Param('mask_kind', _DEFAULT.mask_kind, 'laser mask of the thermal model',
           choices=plant.MASK_KINDS, read_only=True),
     Param('recoat_time', 0.0, 'cooling time between layers [s]; 0 = ambient at every new '
           'layer (Assumption 2)', 0.0, 3600.0, read_only=True),
