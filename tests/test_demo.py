@@ -1,0 +1,199 @@
+# Copyright 2026 PBF spatial control developers
+# SPDX-License-Identifier: Apache-2.0
+"""The project's main job, short: ``pbf demo``, its run directory, report and ``pbf replay``.
+
+The demos here use a coarse plant (0.2 mm x 4 layers window) and a few layers so that the
+whole file runs in about a minute; the full-length acceptance runs are in
+``test_demo_acceptance.py``.
+"""
+
+import os
+from pathlib import Path
+import signal
+import subprocess
+import sys
+
+import numpy as np
+from pbf_core import metrics, voxelize
+from pbf_tools import bag
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+GOLDEN = ROOT / 'tests' / 'golden' / 'prism_3_layers'
+FAST = {'sim_plant': {'mesh_size': 0.2, 'window_layers': 4}}
+
+
+def write_params(path: Path, extra=None) -> Path:
+    """Write a --params file for a fast demo."""
+    import yaml
+    params = dict(FAST)
+    params.update(extra or {})
+    path.write_text(yaml.safe_dump(params))
+    return path
+
+
+def run_pbf(args, timeout=600.0, **kw) -> subprocess.CompletedProcess:
+    """Run ``pbf ARGS`` (the module, so it works with or without the PATH shim)."""
+    return subprocess.run([sys.executable, '-m', 'pbf_tools.cli'] + list(args),
+                          capture_output=True, text=True, timeout=timeout, **kw)
+
+
+def leftovers(marker: str) -> list:
+    """Return the command lines of live processes that mention ``marker``."""
+    out = []
+    for pid in os.listdir('/proc'):
+        if not pid.isdigit() or int(pid) == os.getpid():
+            continue
+        try:
+            cmd = Path(f'/proc/{pid}/cmdline').read_bytes().replace(b'\0', b' ').decode()
+            state = Path(f'/proc/{pid}/stat').read_text().split()[2]
+        except OSError:
+            continue
+        if marker in cmd and state != 'Z':
+            out.append(cmd)
+    return out
+
+
+@pytest.fixture(scope='module')
+def prism_run(tmp_path_factory):
+    """Run a 4-layer prism demo with SILC from layer 2."""
+    tmp = tmp_path_factory.mktemp('demo')
+    run_dir = tmp / 'run'
+    res = run_pbf(['demo', '--layers', '4', '--control-start', '2', '--params',
+                   str(write_params(tmp / 'fast.yaml')), '--out', str(run_dir)])
+    assert res.returncode == 0, res.stdout + res.stderr
+    return run_dir, res
+
+
+def read_maps(bag_dir: Path):
+    return [bag.deserialize(m) for m in bag.read_messages(str(bag_dir), ['/pbf/voxel_map'])]
+
+
+def test_run_directory_is_complete(prism_run):
+    run_dir, res = prism_run
+    assert res.stdout.strip().splitlines()[-1] == str(run_dir)
+    assert 'layer 4 of 4' in res.stdout
+    for name in ('params.yaml', 'summary.json', 'report/index.html', 'bag/metadata.yaml'):
+        assert (run_dir / name).is_file(), name
+    for layer in range(4):
+        assert (run_dir / 'jobs' / f'scan_{layer}.xml').is_file()
+        assert (run_dir / 'jobs' / f'scan_{layer}.rtc5').is_file()
+        assert (run_dir / 'layers' / f'layer_{layer}.npz').is_file()
+    # SILC wrote the tables for layers 1..4 (the one for layer 4 is the build's next table).
+    assert [k for k, _ in metrics.list_power_npz(run_dir / 'layers')] == [1, 2, 3, 4]
+
+
+def test_bag_holds_every_topic_and_frame(prism_run):
+    run_dir, _ = prism_run
+    info = bag.bag_info(str(run_dir / 'bag'))
+    counts = {t.name: t.count for t in info.topics}
+    assert counts['/pbf/job'] == 4 and counts['/pbf/layer_done'] == 4
+    assert counts['/pbf/voxel_map'] == 4 and counts['/pbf/power_table'] == 4
+    dones = [bag.deserialize(m) for m in bag.read_messages(str(run_dir / 'bag'),
+                                                           ['/pbf/layer_done'])]
+    assert counts['/pbf/melt_pool'] == sum(d.samples_sent for d in dones)
+
+
+def test_summary_agrees_with_maps_in_bag(prism_run):
+    run_dir, _ = prism_run
+    summary = metrics.read_summary(run_dir / 'summary.json')
+    maps = [(m.layer, np.frombuffer(m.values, np.float32), np.frombuffer(m.counts, np.uint32))
+            for m in read_maps(run_dir / 'bag')]
+    assert len(maps) == 4
+    assert metrics.check_summary_against_maps(summary, maps) <= 1e-4
+    # The maps in the bag are the voxelizer's files.
+    for layer, values, _ in maps:
+        saved = voxelize.load_layer_npz(run_dir / 'layers' / f'layer_{layer}.npz')
+        np.testing.assert_allclose(values, saved.y_s.astype(np.float32), equal_nan=True)
+
+
+def test_report_pngs_are_not_blank(prism_run):
+    run_dir, _ = prism_run
+    pngs = sorted((run_dir / 'report').glob('*.png'))
+    assert len(pngs) >= 5
+    import matplotlib.image as mpimg
+    for png in pngs:
+        img = mpimg.imread(png)
+        assert img.std() > 0.05, png
+        assert len(np.unique(img.reshape(-1, img.shape[-1]), axis=0)) > 50, png
+
+
+def test_control_lowers_edge_power(prism_run):
+    run_dir, _ = prism_run
+    summary = metrics.read_summary(run_dir / 'summary.json')
+    last = summary['layers'][-1]
+    assert last['controlled']
+    assert last['u_edge'] < last['u_interior'] <= 250.0 + 1e-6
+
+
+def test_replay_reproduces_maps_and_tables(prism_run, tmp_path):
+    run_dir, _ = prism_run
+    res = run_pbf(['replay', str(run_dir / 'bag'), '--out', str(tmp_path / 'replay')])
+    assert res.returncode == 0, res.stdout + res.stderr
+    import json
+    report = json.loads((tmp_path / 'replay' / 'replay.json').read_text())
+    assert report['ok'] and len(report['layers']) == 4
+    assert report['largest_difference'] <= 1e-4
+    assert all('map' in row and 'table' in row for row in report['layers'])
+
+
+def test_golden_bag_replay_keeps_its_tables(tmp_path):
+    res = run_pbf(['replay', str(GOLDEN / 'bag'), '--out', str(tmp_path / 'golden')])
+    assert res.returncode == 0, res.stdout + res.stderr
+    import json
+    report = json.loads((tmp_path / 'golden' / 'replay.json').read_text())
+    assert report['ok'] and report['largest_difference'] <= 1e-4
+    assert [row['layer'] for row in report['layers']] == [0, 1, 2]
+    # Control starts at layer 1: the recorded tables are learned, not nominal.
+    tables = [bag.deserialize(m) for m in bag.read_messages(str(GOLDEN / 'bag'),
+                                                            ['/pbf/power_table'])]
+    assert any(np.nanmin(np.frombuffer(t.power, np.float32)) < 249.0 for t in tables)
+
+
+def test_ctrl_c_leaves_no_process_and_a_readable_bag(tmp_path):
+    run_dir = tmp_path / 'interrupted'
+    proc = subprocess.Popen(
+        [sys.executable, '-m', 'pbf_tools.cli', 'demo', '--layers', '30', '--params',
+         str(write_params(tmp_path / 'fast.yaml')), '--out', str(run_dir)],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        lines = []
+        for line in proc.stdout:
+            lines.append(line)
+            if line.startswith('layer 2 of 30'):
+                proc.send_signal(signal.SIGINT)
+                break
+        else:
+            pytest.fail('demo ended before layer 2: ' + ''.join(lines))
+        rest, _ = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, ''.join(lines) + rest
+    assert 'interrupted' in rest
+    assert leftovers(str(run_dir)) == []
+    info = bag.bag_info(str(run_dir / 'bag'))
+    assert {t.name for t in info.topics} >= {'/pbf/job', '/pbf/melt_pool'}
+    assert (run_dir / 'report' / 'index.html').is_file()
+
+
+def test_half_ellipsoid_report_renders(tmp_path):
+    run_dir = tmp_path / 'ellipsoid'
+    res = run_pbf(['demo', '--part', 'half_ellipsoid', '--layers', '2', '--control-start',
+                   '1', '--params', str(write_params(tmp_path / 'fast.yaml')), '--out',
+                   str(run_dir)])
+    assert res.returncode == 0, res.stdout + res.stderr
+    pngs = list((run_dir / 'report').glob('*.png'))
+    assert len(pngs) >= 5
+    import matplotlib.image as mpimg
+    assert all(mpimg.imread(p).std() > 0.05 for p in pngs)
+
+
+def test_bad_arguments_fail_in_one_line(tmp_path):
+    for args in (['demo', '--part', 'nonsense'], ['demo', '--layers', '0'],
+                 ['demo', '--params', str(tmp_path / 'missing.yaml')],
+                 ['replay', str(tmp_path / 'nobag'), '--out', str(tmp_path / 'x')]):
+        res = run_pbf(args, timeout=60)
+        assert res.returncode != 0
+        assert 'Traceback' not in res.stderr
+        assert len(res.stderr.strip().splitlines()) == 1, res.stderr
