@@ -82,8 +82,8 @@ class Capture:
         """Arm the framer for a job (thread-safe); publishes a pre-empted layer's end."""
         with self.lock:
             result = self.framer.arm(layer, expected, sha256, time.monotonic())
-            if result.closed is not None:
-                self._done(result.closed)
+            for closed in result.closed:
+                self._done(closed)
             if self.framer.armed_layer is not None:
                 self.armed_event.set()
         return result
@@ -91,27 +91,35 @@ class Capture:
     # ------------------------------------------------------------------ loop
 
     def run(self) -> None:
-        """Grab until stopped (the thread's body)."""
+        """Grab until stopped (the thread's body); an unexpected error is logged, not fatal."""
         while not self.stop_event.is_set():
-            if not self.connected:
-                self._reconnect()
-                continue
-            if self.source.on_demand and self.framer.armed_layer is None:
-                self.armed_event.wait(POLL)
-                self.armed_event.clear()
-                continue
             try:
-                frame = self.source.grab(POLL)
-            except SourceLost as exc:
-                self._lost(str(exc))
-                continue
-            if frame is None:
-                if getattr(self.source, 'exhausted', False) and not self._exhausted_logged:
-                    self._exhausted_logged = True
-                    self.log('warning', f'{self.source.describe()}: no more frames', False)
-                self._poll()
-                continue
-            self._handle(frame)
+                self._step()
+            except Exception as exc:  # noqa: B902 - keep capturing whatever one step raised
+                self.log('error', f'capture error: {type(exc).__name__}: {exc}', False)
+                self.stop_event.wait(POLL)
+
+    def _step(self) -> None:
+        """One pass: reconnect, wait to be armed, or grab and handle one frame."""
+        if not self.connected:
+            self._reconnect()
+            return
+        if self.source.on_demand and self.framer.armed_layer is None:
+            self.armed_event.wait(POLL)
+            self.armed_event.clear()
+            return
+        try:
+            frame = self.source.grab(POLL)
+        except SourceLost as exc:
+            self._lost(str(exc))
+            return
+        if frame is None:
+            if getattr(self.source, 'exhausted', False) and not self._exhausted_logged:
+                self._exhausted_logged = True
+                self.log('warning', f'{self.source.describe()}: no more frames', False)
+            self._poll()
+            return
+        self._handle(frame)
 
     def _handle(self, frame: Frame) -> None:
         with self.lock:

@@ -17,7 +17,7 @@ frames are numbered in arrival order.
 
 from dataclasses import dataclass, field
 import math
-from typing import Optional, Set
+from typing import Optional, Set, Tuple
 
 import numpy as np
 
@@ -121,13 +121,14 @@ class ArmResult:
         The framer is now armed for the job's layer.
     reason : str
         Why a job was ignored (empty when armed).
-    closed : LayerClosed or None
-        The layer the job pre-empted, or the job's own layer when it expects no samples.
+    closed : tuple of LayerClosed
+        Layers the job closed: the one it pre-empted, then its own when it expects no
+        samples.
     """
 
     armed: bool
     reason: str = ''
-    closed: Optional[LayerClosed] = None
+    closed: Tuple[LayerClosed, ...] = ()
 
 
 @dataclass
@@ -202,11 +203,11 @@ class Framer:
             return ArmResult(False, f'layer {layer} is already armed')
         if layer in self.closed_layers:
             return ArmResult(False, f'layer {layer} was already closed')
-        closed = self._close('preempted') if self.current is not None else None
+        closed = [self._close('preempted')] if self.current is not None else []
         self.current = _Armed(layer, expected, sha256, now)
         if expected == 0:
-            closed = self._close('complete')
-        return ArmResult(True, '', closed)
+            closed.append(self._close('complete'))
+        return ArmResult(True, '', tuple(closed))
 
     def frame(self, frame: Frame, now: float) -> Decision:
         """Decide the sample number of one grabbed image, or drop it."""

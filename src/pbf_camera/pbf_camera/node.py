@@ -172,12 +172,17 @@ class CameraNode(Node):
 
     def log(self, level: str, text: str, throttle: bool) -> None:
         """Log from the capture thread (throttled for per-frame messages)."""
+        # One call site per severity and throttling: rclpy keys a logging call's settings by
+        # its call site and refuses a severity change there.
         logger = self.get_logger()
-        method = {'info': logger.info, 'warning': logger.warning, 'error': logger.error}[level]
-        if throttle:
-            method(text, throttle_duration_sec=5.0)
+        if level == 'error':
+            logger.error(text)
+        elif level == 'info':
+            logger.info(text)
+        elif throttle:
+            logger.warning(text, throttle_duration_sec=5.0)
         else:
-            method(text)
+            logger.warning(text)
 
     def on_job(self, msg: LayerJob) -> None:
         """Arm for a job's layer."""

@@ -371,6 +371,9 @@ class OpenCvSource(FrameSource):
 TRIGGERS = ('free_run', 'hardware')
 """Acquisition modes of a pylon camera."""
 
+REMOVAL_POLL = 0.1
+"""Longest time [s] between two IsCameraDeviceRemoved() checks while frames flow."""
+
 
 class PylonSource(FrameSource):
     """A Basler camera through pypylon (also its emulation, ``PYLON_CAMEMU=<n>``).
@@ -457,7 +460,11 @@ class PylonSource(FrameSource):
         from pypylon import genicam, pylon
         device = self._select(pylon)
         camera = pylon.InstantCamera(device)
+        self._removal = _removal_handler(pylon)
+        self._removal_checked = time.monotonic()
         try:
+            camera.RegisterConfiguration(self._removal, pylon.RegistrationMode_Append,
+                                         pylon.Cleanup_None)
             camera.Open()
             self.info = (f'{camera.GetDeviceInfo().GetModelName()} '
                          f'{camera.GetDeviceInfo().GetSerialNumber()}')
@@ -510,11 +517,15 @@ class PylonSource(FrameSource):
                 raise SourceError(f'camera {self.info}: {name} {value} is not in '
                                   f'{param.GetMin()}..{param.GetMax()}')
             param.Value = value
-        exposure = node('ExposureTime', 'ExposureTimeAbs')
         if node('ExposureAuto') is not None:
             camera.ExposureAuto.Value = 'Off'
-        if exposure is not None:
-            exposure.SetValue(float(self.exposure_us))
+        # Set every exposure and rate node the device has: the emulation (like GigE aces)
+        # times frames by the *Abs nodes, while it also lists the SFNC ones.
+        exposure = None
+        for name in ('ExposureTime', 'ExposureTimeAbs'):
+            if node(name) is not None:
+                exposure = node(name)
+                exposure.SetValue(float(self.exposure_us))
         if node('GainAuto') is not None:
             camera.GainAuto.Value = 'Off'
         gain = node('Gain')
@@ -533,9 +544,9 @@ class PylonSource(FrameSource):
             enable = node('AcquisitionFrameRateEnable')
             if enable is not None:
                 enable.SetValue(True)
-            rate = node('AcquisitionFrameRate', 'AcquisitionFrameRateAbs')
-            if rate is not None:
-                rate.SetValue(float(self.frame_rate))
+            for name in ('AcquisitionFrameRate', 'AcquisitionFrameRateAbs'):
+                if node(name) is not None:
+                    node(name).SetValue(float(self.frame_rate))
         if self.emulation_images and node('ImageFilename') is not None:
             camera.ImageFilename.Value = str(Path(self.emulation_images).expanduser())
             camera.ImageFileMode.Value = 'On'
@@ -565,14 +576,24 @@ class PylonSource(FrameSource):
                                            pylon.TimeoutHandling_Return)
         except self._genicam.GenericException as exc:
             raise SourceLost(f'camera {self.info}: grab failed: {_first_line(exc)}') from None
+        # pylon (and its emulation) can still hand out buffers after the device has gone, so
+        # removal is checked on every grab: the removal event's flag, and (it costs about
+        # 2 ms) IsCameraDeviceRemoved() at most every REMOVAL_POLL s.
+        now = time.monotonic()
+        removed = self._removal.removed
+        if not removed and (now - self._removal_checked > REMOVAL_POLL
+                            or result is None or not result.IsValid()):
+            self._removal_checked = now
+            removed = camera.IsCameraDeviceRemoved()
+        if removed:
+            if result is not None and result.IsValid():
+                result.Release()
+            raise SourceLost(f'camera {self.info} was removed')
         if result is None or not result.IsValid():
-            if camera.IsCameraDeviceRemoved():
-                raise SourceLost(f'camera {self.info} was removed')
             if not camera.IsGrabbing():
                 raise SourceLost(f'camera {self.info} stopped grabbing')
             return None
         try:
-            now = time.monotonic()
             counter = int(result.GetBlockID())
             stamp = int(result.GetTimeStamp())
             if result.GrabSucceeded():
@@ -588,6 +609,19 @@ class PylonSource(FrameSource):
         camera, self.camera = self.camera, None
         if camera is not None:
             _destroy(camera)
+
+
+def _removal_handler(pylon) -> Any:
+    """Return a pylon configuration handler whose ``removed`` flag the removal event sets."""
+
+    class RemovalHandler(pylon.ConfigurationEventHandler):
+
+        removed = False
+
+        def OnCameraDeviceRemoved(self, camera) -> None:  # noqa: N802 - pylon's name
+            self.removed = True
+
+    return RemovalHandler()
 
 
 def _destroy(camera) -> None:
