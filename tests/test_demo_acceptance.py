@@ -1,0 +1,97 @@
+# Copyright 2026 PBF spatial control developers
+# SPDX-License-Identifier: Apache-2.0
+"""The paper's two experiments on the simulated plant, at full length (issue 7 acceptance).
+
+Each experiment runs the default demo twice, closed loop and open loop, with every node a
+process (``pbf demo``), and compares the runs' ``summary.json``:
+
+* prism, control from layer 10, gamma 0.2: by layer 20 every region's mean melt-pool area
+  is within 10 % of the reference; the edge RMS error is at least 50 % below the open-loop
+  run's; edge powers end below interior powers;
+* half ellipsoid, 67 degree rotation, control from layer 10: the edge-average error over
+  layers 20 to the end is at least 50 % below the open-loop run's.
+"""
+
+from pathlib import Path
+import subprocess
+import sys
+
+import numpy as np
+from pbf_core import metrics
+import pytest
+
+pytestmark = pytest.mark.slow
+
+REGIONS = ('interior', 'edge', 'short')
+
+
+def demo(out: Path, *args: str) -> dict:
+    """Run ``pbf demo ARGS --out OUT`` and return its summary."""
+    res = subprocess.run([sys.executable, '-m', 'pbf_tools.cli', 'demo', *args, '--out',
+                          str(out)], capture_output=True, text=True, timeout=1800)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    return metrics.read_summary(out / 'summary.json')
+
+
+def by_layer(summary: dict) -> dict:
+    return {row['layer']: row for row in summary['layers']}
+
+
+def edge_rms(summary: dict, reference: float, first: int) -> float:
+    """RMS over layers >= first of the edge-mean error (NaN layers skipped)."""
+    errs = [row['y_edge'] - reference for row in summary['layers']
+            if row['layer'] >= first and row.get('y_edge') is not None]
+    return float(np.sqrt(np.mean(np.square(errs))))
+
+
+@pytest.fixture(scope='module')
+def prism(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp('prism')
+    closed = demo(tmp / 'closed')
+    open_ = demo(tmp / 'open', '--open-loop')
+    return closed, open_
+
+
+@pytest.fixture(scope='module')
+def ellipsoid(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp('ellipsoid')
+    closed = demo(tmp / 'closed', '--part', 'half_ellipsoid')
+    open_ = demo(tmp / 'open', '--part', 'half_ellipsoid', '--open-loop')
+    return closed, open_
+
+
+def test_prism_regions_within_10_percent_by_layer_20(prism):
+    closed, _ = prism
+    ref = closed['reference']
+    row = by_layer(closed)[20]
+    for region in REGIONS:
+        value = row[f'y_{region}']
+        assert abs(value - ref) <= 0.1 * ref, (region, value, ref)
+
+
+def test_prism_edge_rms_error_halved_against_open_loop(prism):
+    closed, open_ = prism
+    ref = closed['reference']
+    first = closed['control_start'] + 10
+    assert edge_rms(closed, ref, first) <= 0.5 * edge_rms(open_, ref, first)
+
+
+def test_prism_edge_power_ends_below_interior(prism):
+    closed, open_ = prism
+    last = closed['layers'][-1]
+    assert last['u_edge'] < last['u_interior']
+    # The open loop never left the nominal power.
+    assert all(abs(row['u_edge'] - 250.0) < 1e-6 for row in open_['layers'])
+
+
+def test_ellipsoid_edge_error_halved_from_layer_20(ellipsoid):
+    closed, open_ = ellipsoid
+    ref = closed['reference']
+
+    def mean_abs_edge(summary):
+        errs = [abs(row['y_edge'] - ref) for row in summary['layers']
+                if row['layer'] >= 20 and row.get('y_edge') is not None]
+        return float(np.mean(errs))
+
+    assert len(closed['layers']) == len(open_['layers']) >= 90
+    assert mean_abs_edge(closed) <= 0.5 * mean_abs_edge(open_)
