@@ -4,7 +4,8 @@
 
 Prints JSON lines ``{"name", "value", "unit", "baseline", "ratio"}``; every baseline is
 measured in the same command. Open loop at 250 W with the default :class:`PlantConfig`
-(0.2 mm elements, 25 layers = 1 mm deep window, noise on), one layer each of
+(0.2 mm elements, a 1 mm deep window of 25 layers as 6 graded cells, noise on), one layer
+each of
 
 * the prism (layer 0) and the half ellipsoid's largest layer (layer 0).
 
@@ -14,9 +15,14 @@ Lines per part (``<part>`` = ``prism`` or ``ellipsoid``):
   time of the layer (marks + jumps); ``ratio`` = baseline / value = the real-time factor
   (>= 1: faster than the machine).
 * ``plant_<part>_thermal_ms_per_frame``: thermal cost per camera frame (two core-model
-  steps: background and current track); baseline = one :meth:`ThermalModel.step` of the
-  same window (the paper's single-state model); ``ratio`` = baseline / value.
+  steps: background and current track, :meth:`ThermalModel.step_sparse`); baseline = one
+  checked :meth:`ThermalModel.step` of the same window (the paper's single-state model);
+  ``ratio`` = baseline / value.
 * ``plant_<part>_render_us_per_frame``: rendering cost per frame in the run.
+* ``plant_<part>_thermal_ms_per_frame_vs_uniform`` and ``plant_<part>_wall_s_vs_uniform``:
+  the same, baseline = the same layer on the uniform window (``z_cells='uniform'``, 25
+  cells of one layer, the previous default); ``ratio`` = the speed-up of the graded window
+  (``--no-uniform`` skips these runs).
 
 And for the renderer alone:
 
@@ -29,6 +35,7 @@ Publishing is the node's (not measured here). Run:
 """
 
 import argparse
+from dataclasses import replace
 import json
 import math
 import time
@@ -85,7 +92,7 @@ def bench_render(repeats):
     emit('render_us_per_frame', best * 1e6, 'us', naive * 1e6, naive / best)
 
 
-def bench_layer(name, part, layer, config):
+def bench_layer(name, part, layer, config, uniform=True):
     """Time one open-loop layer at 250 W."""
     plan = scanpath.plan_layer(part, layer)
     job = jobfile.build_job(plan, np.full(plan.num_voxels, np.nan), nominal_power=250.0)
@@ -95,12 +102,8 @@ def bench_layer(name, part, layer, config):
     n = res.num_samples
     emit(f'plant_{name}_wall_s', res.wall_time, 's', res.scan_time,
          res.scan_time / res.wall_time)
-    # baseline: one step of the paper's single-state model on the same window
-    mask = plant.window_mask(part, layer, state.origin, state.shape, config.mesh_size)
-    model = plant.ThermalModel(state.shape, (config.mesh_size, config.mesh_size,
-                                             part.layer_thickness), 1.0 / config.sample_rate,
-                               mask=mask, powder_mode='excluded',
-                               absorptivity=config.absorptivity, origin=state.origin)
+    # baseline: one checked ThermalModel.step of the same window (the same z cells)
+    model = plant._model(part, layer, state.origin, state.shape, config)
     x = np.zeros(model.num_states)
     h = model.laser_mask(res.positions[n // 2])
     k = 200
@@ -112,18 +115,31 @@ def bench_layer(name, part, layer, config):
     emit(f'plant_{name}_thermal_ms_per_frame', per * 1e3, 'ms', one * 1e3, one / per)
     emit(f'plant_{name}_render_us_per_frame', res.render_time / n * 1e6, 'us',
          res.render_time / n * 1e6, 1.0)
+    if uniform:
+        # baseline: the same layer on the uniform window (25 cells of one layer, the
+        # previous default), thermal cost per frame
+        ucfg = replace(config, z_cells='uniform')
+        ust = plant.new_build(part, ucfg)
+        ust.layer = layer
+        ures = plant.simulate_layer(job, ust, ucfg, np.random.default_rng(0))
+        emit(f'plant_{name}_thermal_ms_per_frame_vs_uniform', per * 1e3, 'ms',
+             ures.thermal_time / n * 1e3, ures.thermal_time / res.thermal_time)
+        emit(f'plant_{name}_wall_s_vs_uniform', res.wall_time, 's', ures.wall_time,
+             ures.wall_time / res.wall_time)
 
 
 def main():
     """Run the benchmark."""
     parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     parser.add_argument('--repeats', type=int, default=3)
+    parser.add_argument('--no-uniform', action='store_true',
+                        help='skip the uniform-window reference runs')
     args = parser.parse_args()
     bench_render(args.repeats)
     config = plant.PlantConfig()
-    bench_layer('prism', geometry.prism(), 0, config)
+    bench_layer('prism', geometry.prism(), 0, config, not args.no_uniform)
     ell = geometry.half_ellipsoid()
-    bench_layer('ellipsoid', ell, ell.largest_layer(), config)
+    bench_layer('ellipsoid', ell, ell.largest_layer(), config, not args.no_uniform)
 
 
 if __name__ == '__main__':

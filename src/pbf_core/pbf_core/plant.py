@@ -71,7 +71,7 @@ Units: mm, s, W, K (rise over ambient).
 from dataclasses import dataclass, field, replace
 import math
 import time
-from typing import List, Optional, Sequence
+from typing import List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import scipy.sparse as sp
@@ -85,10 +85,49 @@ from .thermal import Material, STEEL, ThermalModel
 
 __all__ = [
     'PlantConfig', 'PlantState', 'LayerResult', 'LayerInputs', 'new_build', 'layer_inputs',
-    'simulate_layer', 'recoat', 'run_layers', 'window_mask',
+    'simulate_layer', 'recoat', 'run_layers', 'window_mask', 'graded_cells', 'Z_CELLS',
 ]
 
 MASK_KINDS = ('point', 'distributed', 'gaussian')
+Z_CELLS = ('graded', 'uniform')
+GRADING_RATIO = 1.6
+
+
+def graded_cells(layers: int, ratio: float = GRADING_RATIO) -> Tuple[int, ...]:
+    """Layer counts of a graded window, top cell first: ``1, 2, 3, 5, 8, ...``.
+
+    The top cell is a single layer (the one being scanned); each next one is ``ratio`` times
+    the one above it, rounded (at least one layer more), until ``layers`` are used; a
+    remainder of at least half the last cell is a cell of its own, a smaller one joins the
+    last cell. 25 layers give
+    ``(1, 2, 3, 5, 8, 6)``, 12 give ``(1, 2, 3, 6)``.
+
+    Parameters
+    ----------
+    layers : int
+        Layers the window covers (``window_layers``).
+    ratio : float
+        Growth of the cell thickness from one cell to the next.
+
+    Returns
+    -------
+    tuple of int
+    """
+    layers = int(layers)
+    if layers < 1:
+        raise ValueError(f'layers must be >= 1, got {layers!r}')
+    cells = [1]
+    while sum(cells) < layers:
+        nxt = max(int(round(cells[-1] * ratio)), cells[-1] + 1)
+        rest = layers - sum(cells)
+        if rest <= nxt:
+            if rest * 2 >= cells[-1] or len(cells) == 1:
+                cells.append(rest)
+            else:
+                cells[-1] += rest
+            break
+        cells.append(nxt)
+    return tuple(cells)
 
 
 @dataclass(frozen=True)
@@ -124,6 +163,10 @@ class PlantConfig:
         None: Assumption 2 (ambient at each new layer); else cooling time [s] after the shift.
     render : pbf_core.render.RenderConfig
         Camera and melt-pool source.
+    z_cells : 'graded', 'uniform' or tuple of int
+        Cells of the window in z, as numbers of layers, top cell first, summing to
+        ``window_layers``: ``'uniform'`` is one layer per cell; ``'graded'`` (default) is
+        :func:`graded_cells` (one 40-um top layer, then cells growing ~1.6x to the bottom).
     """
 
     mesh_size: float = 0.2
@@ -139,6 +182,7 @@ class PlantConfig:
     jump_cooling: bool = True
     recoat_time: Optional[float] = None
     render: RenderConfig = field(default_factory=RenderConfig)
+    z_cells: Union[str, Tuple[int, ...]] = 'graded'
 
     def __post_init__(self) -> None:
         if not self.mesh_size > 0:
@@ -159,6 +203,29 @@ class PlantConfig:
             raise ValueError(f'recoat_time must be None or > 0 s, got {self.recoat_time!r}')
         if not self.sample_rate > 0:
             raise ValueError(f'sample_rate must be > 0 Hz, got {self.sample_rate!r}')
+        if isinstance(self.z_cells, str):
+            if self.z_cells not in Z_CELLS:
+                raise ValueError(f'z_cells must be one of {Z_CELLS} or a tuple of layer '
+                                 f'counts, got {self.z_cells!r}')
+        else:
+            try:
+                cells = tuple(int(c) for c in self.z_cells)
+                ok = all(int(c) == c for c in self.z_cells)
+            except (TypeError, ValueError):
+                cells, ok = (), False
+            if not ok or not cells or min(cells) < 1 or sum(cells) != self.window_layers:
+                raise ValueError(f'z_cells must be positive layer counts summing to '
+                                 f'window_layers = {self.window_layers}, got {self.z_cells!r}')
+            object.__setattr__(self, 'z_cells', cells)
+
+    @property
+    def cells(self) -> Tuple[int, ...]:
+        """Layers per window cell in z, top cell first (see ``z_cells``)."""
+        if self.z_cells == 'uniform':
+            return (1,) * int(self.window_layers)
+        if self.z_cells == 'graded':
+            return graded_cells(int(self.window_layers))
+        return tuple(self.z_cells)
 
 
 @dataclass
@@ -291,37 +358,53 @@ def _window(part: Part, config: PlantConfig):
     n2 = int(math.ceil((y1 - y0 + 2 * m) / d))
     cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
     origin = (cx - 0.5 * n1 * d, cy - 0.5 * n2 * d)
-    return origin, (n1, n2, int(config.window_layers))
+    return origin, (n1, n2, len(config.cells))
 
 
 def window_mask(part: Part, layer: int, origin: Sequence[float], shape: Sequence[int],
-                mesh_size: float) -> np.ndarray:
+                mesh_size: float, cells: Optional[Sequence[int]] = None) -> np.ndarray:
     """Solid mask ``(N1, N2, L)`` of the window while ``layer`` is scanned.
 
-    Window layer ``d`` (0 = bottom) holds part layer ``layer - (L - 1 - d)``; below part
-    layer 0 lies the build plate (solid).
+    Uniform window (``cells`` None): window layer ``d`` (0 = bottom) holds part layer
+    ``layer - (L - 1 - d)``. Graded window: ``cells`` are the layers of each cell, top
+    first (:attr:`PlantConfig.cells`), and a cell takes the section of the part layer at
+    (or just below) its centre. Below part layer 0 lies the build plate (solid).
     """
     n1, n2, n_l = shape
+    if cells is None:
+        cells = (1,) * n_l
+    if len(cells) != n_l:
+        raise ValueError(f'cells must have {n_l} entries (shape[2]), got {tuple(cells)!r}')
+    below = np.concatenate([[0], np.cumsum(cells[:-1])])    # layers above each cell's top
     xs = origin[0] + (np.arange(n1) + 0.5) * mesh_size
     ys = origin[1] + (np.arange(n2) + 0.5) * mesh_size
     gx, gy = np.meshgrid(xs, ys, indexing='ij')
     out = np.ones((n1, n2, n_l), dtype=bool)
     for d in range(n_l):
-        lay = layer - (n_l - 1 - d)
+        c = n_l - 1 - d                                     # cell index from the top
+        lay = layer - int(below[c]) - int(cells[c]) // 2
         if lay >= 0:
             out[:, :, d] = contains_xy(part.section(lay), gx, gy)
     return out
 
 
+def _thickness(part: Part, config: PlantConfig) -> Optional[np.ndarray]:
+    """Cell thicknesses bottom first (None for the uniform window)."""
+    cells = config.cells
+    if all(c == 1 for c in cells):
+        return None
+    return np.asarray(cells[::-1], dtype=float) * part.layer_thickness
+
+
 def _model(part: Part, layer: int, origin, shape, config: PlantConfig,
            dt: Optional[float] = None, scheme: str = 'explicit',
            substeps: Optional[int] = None) -> ThermalModel:
-    mask = window_mask(part, layer, origin, shape, config.mesh_size)
+    mask = window_mask(part, layer, origin, shape, config.mesh_size, config.cells)
     return ThermalModel(shape, (config.mesh_size, config.mesh_size, part.layer_thickness),
                         1.0 / config.sample_rate if dt is None else dt,
                         material=config.material, mask=mask, powder_mode='excluded',
                         scheme=scheme, substeps=substeps, absorptivity=config.absorptivity,
-                        origin=origin)
+                        origin=origin, thickness=_thickness(part, config))
 
 
 def new_build(part: Part, config: Optional[PlantConfig] = None) -> PlantState:
@@ -501,7 +584,6 @@ def simulate_layer(job: jobfile.ScanJob, state: PlantState,
     grad = np.zeros((n_t, 2))
     spot = np.zeros(n_t)
     n = model.num_states
-    n_in = model.num_inputs
     # superposition: x = x_bg (heat of every earlier track, the renderer's background)
     #                  + x_trk (the track the frame is on, drawn by the sub-mesh source)
     if n_t:
@@ -522,11 +604,11 @@ def simulate_layer(job: jobfile.ScanJob, state: PlantState,
         n_cool = np.floor(inp.idle / model.substep + 0.5).astype(np.int64)
     t_th = 0.0
     t_rd = 0.0
-    h_new = np.zeros(n_in)
-    h_old = np.zeros(n_in)
     x_bg = np.array(state.x, dtype=float)
     x_trk = np.zeros(n)
+    work = np.empty((2, n))
     cur = -1
+    power = inp.power
     for k in range(n_t):
         t0 = time.perf_counter()
         trk = inp.track[k + 1]
@@ -534,21 +616,15 @@ def simulate_layer(job: jobfile.ScanJob, state: PlantState,
             x_bg += x_trk
             x_trk.fill(0.0)
             cur = trk
+        u = float(power[k])
         a, b = m_own.indptr[k], m_own.indptr[k + 1]
-        h_new[m_own.indices[a:b]] = m_own.data[a:b]
-        x_trk = model.step(x_trk, h_new, inp.power[k])
-        h_new[m_own.indices[a:b]] = 0.0
+        x_trk[:] = model.step_sparse(x_trk, m_own.indices[a:b], m_own.data[a:b], u, work)
         a, b = m_old.indptr[k], m_old.indptr[k + 1]
-        if b > a:
-            h_old[m_old.indices[a:b]] = m_old.data[a:b]
-            x_bg = model.step(x_bg, h_old, inp.power[k])
-            h_old[m_old.indices[a:b]] = 0.0
-        else:
-            x_bg = model.step(x_bg)
+        x_bg[:] = model.step_sparse(x_bg, m_old.indices[a:b], m_old.data[a:b], u, work)
         if cool is not None:
             for _ in range(int(n_cool[k])):
-                x_bg = cool.step(x_bg)
-                x_trk = cool.step(x_trk)
+                x_bg[:] = cool.step_sparse(x_bg, work=work)
+                x_trk[:] = cool.step_sparse(x_trk, work=work)
         xs = x_bg[idx[k]]
         b = float(xs @ w[k])
         g = (float(xs @ gxw[k]), float(xs @ gyw[k]))
@@ -556,7 +632,7 @@ def simulate_layer(job: jobfile.ScanJob, state: PlantState,
         grad[k] = g
         spot[k] = x_bg[spot_idx[k]] + x_trk[spot_idx[k]]
         t1 = time.perf_counter()
-        frames[k] = ren.render(inp.power[k], inp.velocity, inp.direction[k + 1], b, g, rng=rng)
+        frames[k] = ren.render(u, inp.velocity, inp.direction[k + 1], b, g, rng=rng)
         t_rd += time.perf_counter() - t1
         t_th += t1 - t0
     x = x_bg + x_trk
@@ -592,8 +668,30 @@ def recoat(state: PlantState, result: LayerResult,
         return replace(state, layer=nxt, x=np.zeros(n))
     model = _model(state.part, min(nxt, state.part.num_layers - 1), state.origin, state.shape,
                    config, dt=config.recoat_time, scheme='implicit', substeps=20)
-    x = model.recoat(result.state, reset='none') * model.active.ravel(order='F')
+    if model.thickness is None:
+        x = model.recoat(result.state, reset='none')
+    else:
+        x = _shift_graded(result.state, state.shape, config.cells)
+    x = x * model.active.ravel(order='F')
     return replace(state, layer=nxt, x=model.step(x))
+
+
+def _shift_graded(x: np.ndarray, shape: Sequence[int], cells: Sequence[int]) -> np.ndarray:
+    """Shift a graded window's state down one layer (the new top layer at ambient).
+
+    Each cell's value is spread over its layers, the layers move down one (the bottom one
+    leaves the window), and each cell takes the mean of the layers it then holds: the
+    uniform window's ``Delta_1`` when every cell is one layer.
+    """
+    n1, n2, n_l = shape
+    per = np.asarray(cells[::-1])                       # bottom first
+    field = np.asarray(x, dtype=float).reshape((n1, n2, n_l), order='F')
+    layers = np.repeat(field, per, axis=2)              # (n1, n2, window_layers), bottom first
+    shifted = np.zeros_like(layers)
+    shifted[:, :, :-1] = layers[:, :, 1:]
+    starts = np.concatenate([[0], np.cumsum(per)[:-1]])
+    out = np.add.reduceat(shifted, starts, axis=2) / per
+    return out.ravel(order='F')
 
 
 def run_layers(part: Part, layers: int, config: Optional[PlantConfig] = None,

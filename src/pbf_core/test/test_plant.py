@@ -43,6 +43,16 @@ def _job(tracks, power=250.0, jump_speed=2000.0):
 TWO_TRACKS = [((0.5, 1.5), (3.5, 1.5)), ((3.5, 1.7), (0.5, 1.7))]
 
 
+def _core_model(part, state, cfg):
+    """Build the core model of layer 0's window by hand, with the plant's z cells."""
+    cells = cfg.cells
+    mask = plant.window_mask(part, 0, state.origin, state.shape, cfg.mesh_size, cells)
+    thickness = None if set(cells) == {1} else 0.04 * np.array(cells[::-1], dtype=float)
+    return ThermalModel(state.shape, (0.2, 0.2, 0.04), 1 / 2000.0, mask=mask,
+                        powder_mode='excluded', absorptivity=cfg.absorptivity,
+                        origin=state.origin, thickness=thickness)
+
+
 def test_determinism_bit_identical():
     part = _block()
     job = _job(TWO_TRACKS)
@@ -59,10 +69,7 @@ def test_single_track_state_is_the_core_model():
     job = _job(TWO_TRACKS[:1])
     state = plant.new_build(part, QUIET)
     res = plant.simulate_layer(job, state, QUIET)
-    mask = plant.window_mask(part, 0, state.origin, state.shape, QUIET.mesh_size)
-    model = ThermalModel(state.shape, (0.2, 0.2, 0.04), 1 / 2000.0, mask=mask,
-                         powder_mode='excluded', absorptivity=QUIET.absorptivity,
-                         origin=state.origin)
+    model = _core_model(part, state, QUIET)
     p = res.positions
     x = np.zeros(model.num_states)
     spot = []
@@ -86,10 +93,7 @@ def test_background_is_the_model_field_of_earlier_tracks():
     state = plant.new_build(part, cfg)
     res = plant.simulate_layer(job, state, cfg, np.random.default_rng(0))
     inp = plant.layer_inputs(job, cfg)
-    mask = plant.window_mask(part, 0, state.origin, state.shape, cfg.mesh_size)
-    model = ThermalModel(state.shape, (0.2, 0.2, 0.04), 1 / 2000.0, mask=mask,
-                         powder_mode='excluded', absorptivity=cfg.absorptivity,
-                         origin=state.origin)
+    model = _core_model(part, state, cfg)
     first = inp.sub_track[:, 0] == 0          # deposits of track 0 (the core model's input)
     x = np.zeros(model.num_states)
     second = inp.track[1:] == 1
@@ -167,7 +171,7 @@ def test_half_ellipsoid_layer_mean_follows_track_length():
     order_len = np.argsort(np.argsort(lengths))
     order_area = np.argsort(np.argsort(means))
     rho = np.corrcoef(order_len, order_area)[0, 1]  # Spearman rank correlation
-    assert rho <= -0.8                          # longer tracks, cooler layer
+    assert rho <= -0.8 + 1e-12                  # longer tracks, cooler layer (4 of 5 ranks)
     assert means[int(np.argmin(lengths))] > means[int(np.argmax(lengths))]
 
 
