@@ -12,10 +12,17 @@
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>pbf_interfaces</exec_depend>
   <exec_depend>pbf_core</exec_depend>
+  <exec_depend>pbf_tools</exec_depend>
+  <exec_depend>python3-numpy</exec_depend>
+  <exec_depend>python3-opencv</exec_depend>
+  <!-- pypylon (Basler pylon) has no rosdep key: pip install pypylon (ros2_ws/requirements) -->
 
   <test_depend>ament_flake8</test_depend>
   <test_depend>ament_pep257</test_depend>
   <test_depend>python3-pytest</test_depend>
+  <test_depend>pbf_voxelizer</test_depend>
+  <test_depend>pbf_silc</test_depend>
+  <test_depend>pbf_sim_plant</test_depend>
 
   <export>
     <build_type>ament_python</build_type>
