@@ -278,6 +278,12 @@ def test_wrong_grid_and_size_rejected_then_timeout_writes_last_good(ros, tmp_pat
     assert np.all(mark_powers(job) == 270.0)
     assert log.find('info', 'layer 2: scan_2.xml')[0].endswith(
         'no table within 0.5 s: last good powers)')
+    # The table of layer 2 arriving now is late: ignored, the job stays as written.
+    written = Path(ros.job(2).job_path).read_bytes()
+    send(ros, log, table_msg(bridge, 2, np.full(n, 290.0)))
+    assert log.find('warning', 'power table for layer 2 ignored (stale)')
+    assert Path(ros.job(2).job_path).read_bytes() == written
+    assert bridge.next_layer == 3 and [j.layer for j in ros.jobs] == [0, 1, 2]
 
 
 def test_stale_and_early_tables_ignored(ros, tmp_path):
