@@ -22,9 +22,7 @@ from pbf_interfaces.msg import LayerDone, LayerJob, MeltPoolFrame
 from pbf_tools.conversions import frame_msg
 from pbf_tools.noderun import run_node
 from pbf_tools.params import declare, Param
-from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from rclpy.time import Time
 
 from . import qos
@@ -95,21 +93,6 @@ PARAMS = (
 )
 
 
-STRING_IDS = ('serial_number', 'user_id')
-"""String parameters that often look like numbers (Basler serial numbers are digits)."""
-
-
-def _numbers_as_strings(node: Node, names) -> None:
-    """Turn ``-p serial_number:=40012345`` (parsed as an integer) into the string it means."""
-    overrides = getattr(node, '_parameter_overrides', None)
-    if not isinstance(overrides, dict):
-        return
-    for name in names:
-        param = overrides.get(name)
-        if param is not None and param.type_ in (Parameter.Type.INTEGER, Parameter.Type.DOUBLE):
-            overrides[name] = Parameter(name, Parameter.Type.STRING, str(param.value))
-
-
 def make_source(v: dict) -> FrameSource:
     """Return the (not yet opened) source of a node's parameter values."""
     roi = {'width': v['roi_width'], 'height': v['roi_height'],
@@ -135,11 +118,7 @@ class CameraNode(Node):
 
     def __init__(self, **kwargs) -> None:
         super().__init__('camera', **kwargs)
-        _numbers_as_strings(self, STRING_IDS)
-        try:
-            self.values = v = declare(self, PARAMS)
-        except InvalidParameterTypeException as exc:
-            raise ValueError(str(exc).split(':')[0]) from None
+        self.values = v = declare(self, PARAMS)
         if v['source'] == 'pylon' and v['serial_number'] and v['user_id']:
             raise ValueError('give serial_number or user_id, not both')
         self.source = make_source(v)

@@ -12,6 +12,7 @@ from typing import Any, Callable, Dict, Optional, Sequence
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rcl_interfaces.msg import ParameterType, SetParametersResult
+from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
@@ -59,8 +60,13 @@ class Param:
         desc = self.description
         if self.choices:
             desc += f" (one of: {', '.join(self.choices)})"
-        d = ParameterDescriptor(name=self.name, type=_TYPES[type(self.default)],
-                                description=desc, read_only=self.read_only)
+        is_str = isinstance(self.default, str)
+        # A string parameter accepts any type on the command line (``-p serial:=40012345`` is
+        # parsed as an integer) and is converted back to the string the user meant.
+        d = ParameterDescriptor(
+            name=self.name,
+            type=ParameterType.PARAMETER_NOT_SET if is_str else _TYPES[type(self.default)],
+            description=desc, read_only=self.read_only, dynamic_typing=is_str)
         if isinstance(self.default, float) and self.low is not None and self.high is not None:
             d.floating_point_range = [FloatingPointRange(
                 from_value=float(self.low), to_value=float(self.high), step=0.0)]
@@ -70,11 +76,23 @@ class Param:
                 from_value=int(self.low), to_value=int(self.high), step=0)]
         return d
 
+    def convert(self, value: Any) -> Any:
+        """Return ``value`` in the parameter's type where that is lossless.
+
+        An int becomes a float for a float parameter, a number given for a string parameter
+        its string.
+        """
+        kind = type(self.default)
+        if kind is float and isinstance(value, int) and not isinstance(value, bool):
+            return float(value)
+        if kind is str and isinstance(value, (int, float)) and not isinstance(value, bool):
+            return str(value)
+        return value
+
     def problem(self, value: Any) -> Optional[str]:
         """Return why ``value`` is refused, or None when it is valid."""
         kind = type(self.default)
-        if kind is float and isinstance(value, int) and not isinstance(value, bool):
-            value = float(value)
+        value = self.convert(value)
         if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
             return f'{self.name} must be a {kind.__name__}, got {value!r}'
         if kind is float and not math.isfinite(value):
@@ -114,9 +132,10 @@ def declare(node: Node, params: Sequence[Param]) -> Dict[str, Any]:
     table = {p.name: p for p in params}
     values = {}
     for p in params:
-        value = node.declare_parameter(p.name, p.default, p.descriptor()).value
-        if isinstance(p.default, float) and isinstance(value, int):
-            value = float(value)
+        try:
+            value = p.convert(node.declare_parameter(p.name, p.default, p.descriptor()).value)
+        except InvalidParameterTypeException:
+            raise ValueError(f'{p.name} must be a {type(p.default).__name__}') from None
         reason = p.problem(value)
         if reason is not None:
             raise ValueError(reason)
@@ -132,7 +151,7 @@ def declare(node: Node, params: Sequence[Param]) -> Dict[str, Any]:
                 return SetParametersResult(successful=False, reason=reason)
         for change in changes:
             if change.name in table:
-                values[change.name] = change.value
+                values[change.name] = table[change.name].convert(change.value)
         return SetParametersResult(successful=True)
 
     node.add_on_set_parameters_callback(on_set)
