@@ -11,10 +11,12 @@ What one layer does (:func:`simulate_layer`)
 2. At every camera period the thermal state of the layer's window advances by the core
    model, :meth:`pbf_core.thermal.ThermalModel.step`, ``x(k+1) = A x(k) + B h(k) u_t(k)``
    with the model's own laser mask ``h(k)`` at ``p(k)`` (``'point'`` by default, the
-   paper's), followed by ``round(idle / h_s)`` laser-off steps of a second core model whose
-   period is the first one's sub-step ``h_s`` when a jump lies in the interval. The plant
-   adds no physics: with no jumps the state is exactly the core model's simulation of the
-   same input (tested to 1e-9).
+   paper's), followed, when a jump lies in the interval, by laser-off cooling for exactly
+   the jump time (:meth:`pbf_core.thermal.ThermalModel.cool`: explicit sub-steps of
+   ``idle / ceil(idle / h_max)``; until this version the idle time was rounded to a number of
+   model sub-steps, which for the prism's 56-us jumps meant 100 us at 40-um cells). The
+   plant adds no physics: with no jumps the state is exactly the core model's simulation of
+   the same input (tested to 1e-9).
 3. Frame ``k`` (``y_t(k+1)``) is rendered at ``p(k+1)`` by :class:`pbf_core.render.FrameRenderer`
    from the background field of ``x(k+1)``: the top-layer temperature at ``p(k+1)``
    (bilinear over the solid elements around it) and its gradient, plus the sub-mesh
@@ -28,11 +30,17 @@ What one layer does (:func:`simulate_layer`)
 The window
 ----------
 The thermal window covers the part's footprint over all layers plus ``margin``; elements
-are ``mesh_size`` wide and one layer (40 um) thick, ``window_layers`` deep (default 25 layers,
-1 mm, so that heat is carried from track to track: DESIGN.md section 9). Element ``(i, j, d)``
-is solid where the part's section of layer ``l - (L - 1 - d)`` contains its centre (the build
-plate, solid, below layer 0); powder is removed (``powder_mode='excluded'``: adiabatic part
-edges; loose powder conducts ~100 times less than the part).
+are ``mesh_size`` wide; in z the window covers ``window_layers`` layers (default 25 layers,
+1 mm, so that heat is carried from track to track: DESIGN.md section 9) as graded cells
+(``z_cells='graded'``, :func:`graded_cells`): the top cell is the layer being scanned
+(40 um), the cells below it hold 2, 3, 5, 8, 6 layers. The explicit sub-step is then set
+by a thin cell over a thicker one, so a sample period takes 2 sub-steps over 6 cells instead
+of 5 over 25 (``z_cells='uniform'`` keeps one layer per cell). A cell is solid where the
+part's section of the layer at (or just below) its centre contains the element's centre
+(the build plate, solid, below layer 0); powder is removed (``powder_mode='excluded'``:
+adiabatic part edges; loose powder conducts ~100 times less than the part). With a finite
+``recoat_time`` the graded state is shifted down one layer by spreading each cell over its
+layers and averaging back.
 
 Why the background excludes the current track
 ---------------------------------------------
@@ -47,23 +55,36 @@ costs two model steps per frame.
 
 Calibration, gain, hot regions (defaults; measured, see ``test_plant.py``)
 ----------------------------------------------------------------------------
-* The camera exposure is calibrated with the prism's interior background at the default
-  window (median 160 K, :data:`pbf_core.render.NOMINAL_INTERIOR_BACKGROUND`): interior
-  melt-pool area at 250 W, 0.8 m/s: 42.9 px (defaults), 41.2 px (0.2 mm, 12 layers);
-* local gain near 250 W with the background rising with power: 0.33 px/W (200-300 W,
-  short 3 mm tracks); at a fixed background the renderer alone gives 0.24 px/W;
-* prism, 0.5 mm voxels: edge voxels / interior (depth 3) = 1.33 (defaults) and 1.34
-  (coarse); the apex (rightmost ten tracks) 86 px against 41-43 px interior;
+* The camera exposure is calibrated with the prism's interior background
+  (:data:`pbf_core.render.NOMINAL_INTERIOR_BACKGROUND`, 160 K; the median background of
+  prism layer 0 is 166 K with the graded default, 165 K with the uniform window): interior
+  melt-pool area at 250 W, 0.8 m/s: 43.1 px (defaults), 41.3 px (0.2 mm, 12 layers as cells
+  of 1, 2, 3, 6);
+* local gain near 250 W with the background rising with power: 0.36 px/W (defaults),
+  0.34 px/W (coarse) (200-300 W, short 3 mm tracks); at a fixed background the renderer
+  alone gives 0.24 px/W;
+* prism, 0.5 mm voxels, layers 1-10: edge voxels / interior (depth 3) = 1.70 (defaults and
+  coarse); the apex (rightmost ten tracks) 115 px against 41-43 px interior. The hot regions
+  are the quantities most sensitive to the discretisation. On prism layer 0 alone: graded
+  default 1.62 (apex 102 px); graded with 4x the sub-steps 1.53; uniform 25 layers 1.43
+  (apex 90 px); uniform with 4x the sub-steps 1.39 (apex 88 px); the cells
+  ``(1, 1, 2, 3, 5, 8, 5)`` give 1.46 at 2.7x the default's thermal cost. The interior
+  (43.2 px) and the gain agree within 0.3 px and 0.01 px/W across all of these;
 * half ellipsoid, 67 degree rotation: the layer mean falls as the mean track length grows
-  (rank correlation <= -0.8 over layers 0-4 at the coarse mesh, asserted). The paper's
-  sentence "hotter on the longer paths" reads the other way; the plant follows the physics
-  and the issue's acceptance: shorter tracks give the previous track less time to cool.
+  (rank correlation -0.8 over layers 0-4, asserted <= -0.8: layers 1 and 2, 6.6 and 7.3 mm
+  tracks, are within 0.3-0.7 px of each other and swap; the uniform window gives -0.9). The
+  paper's sentence "hotter on the longer paths" reads the other way; the plant follows the
+  physics and the issue's acceptance: shorter tracks give the previous track less time to
+  cool.
 
-Cost: about 3.6 ms of thermal step per frame at the defaults (two steps of 5 explicit
-sub-steps over 56 x 56 x 25 elements), 0.1-0.2 ms of rendering: a real-time factor of
-~0.13 (``bench/bench_plant.py``). What limits it is the window's 25 uniform 40-um layers
-(the sub-step is set by ``dz``, the state size by ``L``); a graded mesh below the top
-layers in :mod:`pbf_core.thermal` would cut both.
+Cost (``bench/bench_plant.py``, this 2-core machine): about 0.30 ms of thermal step per
+frame at the defaults (two steps of 2 explicit sub-steps over 53 x 53 x 6 elements, no
+allocation, :meth:`pbf_core.thermal.ThermalModel.step_sparse`; the uniform 25-layer window
+takes 3.6 ms), 0.1-0.2 ms of rendering: a real-time factor of ~0.8 (prism) and ~1.0 (largest
+half-ellipsoid layer), against ~0.13 before. What limits it now: the two model steps per
+frame (the two-part state; each step is two sparse products of ~130 k non-zeros), the
+renderer (a third to a half of the time) and per-layer set-up (~0.1 s: the sampling, two
+masks, the model's assembly).
 
 Units: mm, s, W, K (rise over ambient).
 """
@@ -573,10 +594,7 @@ def simulate_layer(job: jobfile.ScanJob, state: PlantState,
     part = state.part
     inp = layer_inputs(job, config)
     model = _model(part, state.layer, state.origin, state.shape, config)
-    cool = None
-    if config.jump_cooling and np.any(inp.idle > 0):
-        cool = _model(part, state.layer, state.origin, state.shape, config, dt=model.substep,
-                      substeps=1)
+    cooling = config.jump_cooling and np.any(inp.idle > 0)
     n_t = inp.num_samples
     ny, nx = config.render.camera.shape
     frames = np.empty((n_t, ny, nx), dtype=np.uint8)
@@ -601,7 +619,6 @@ def simulate_layer(job: jobfile.ScanJob, state: PlantState,
         m_old.sum_duplicates()
         spot_idx = np.array([model.top_indices[a + b * model.shape[0]] for a, b in
                              (model.element_of(p) for p in inp.positions[1:])])
-        n_cool = np.floor(inp.idle / model.substep + 0.5).astype(np.int64)
     t_th = 0.0
     t_rd = 0.0
     x_bg = np.array(state.x, dtype=float)
@@ -621,10 +638,9 @@ def simulate_layer(job: jobfile.ScanJob, state: PlantState,
         x_trk[:] = model.step_sparse(x_trk, m_own.indices[a:b], m_own.data[a:b], u, work)
         a, b = m_old.indptr[k], m_old.indptr[k + 1]
         x_bg[:] = model.step_sparse(x_bg, m_old.indices[a:b], m_old.data[a:b], u, work)
-        if cool is not None:
-            for _ in range(int(n_cool[k])):
-                x_bg[:] = cool.step_sparse(x_bg, work=work)
-                x_trk[:] = cool.step_sparse(x_trk, work=work)
+        if cooling and inp.idle[k] > 0:
+            x_bg[:] = model.cool(x_bg, inp.idle[k], work)
+            x_trk[:] = model.cool(x_trk, inp.idle[k], work)
         xs = x_bg[idx[k]]
         b = float(xs @ w[k])
         g = (float(xs @ gxw[k]), float(xs @ gyw[k]))

@@ -643,6 +643,49 @@ class ThermalModel:
             x = y
         return x
 
+    def cool(self, x: np.ndarray, duration: float,
+             work: Optional[np.ndarray] = None) -> np.ndarray:
+        """Laser-off evolution of one state over ``duration`` [s] (e.g. a jump's time).
+
+        Explicit scheme: ``n = ceil(duration / max_substep)`` forward-Euler sub-steps of
+        ``duration / n`` (each within the positivity limit, so the result stays >= 0 and
+        conserves energy on adiabatic faces), with the sub-step matrices cached per
+        ``(n, duration)``. Implicit scheme: one backward-Euler solve of a model of period
+        ``duration``. No input checks (see :meth:`step_sparse`; ``work`` likewise).
+        """
+        duration = float(duration)
+        if not duration > 0:
+            return np.array(x, dtype=float)
+        if self._S is None:
+            m = ThermalModel(self.shape, self.spacing, duration, self.material, self.solid,
+                             self.powder, self.powder_mode, self.bottom, 'implicit', 1,
+                             self.absorptivity, self.origin, self.thickness)
+            return m.step(x)
+        n = max(1, int(math.ceil(duration / self.max_substep * (1 - 1e-12))))
+        key = (n, round(duration, 12))
+        cache = self.__dict__.setdefault('_cool_cache', {})
+        a = cache.get(key)
+        if a is None:
+            if len(cache) > 64:
+                cache.clear()
+            h = duration / n
+            a = sp.csr_matrix(sp.diags(self._act.astype(float))
+                              + sp.diags(h * self.inv_capacity) @ self.G)
+            a.eliminate_zeros()
+            cache[key] = a
+        m = self.num_states
+        if work is None:
+            work = np.empty((2, m))
+        for s in range(n):
+            y = work[s % 2]
+            if _csr_matvec is not None:
+                y.fill(0.0)
+                _csr_matvec(m, m, a.indptr, a.indices, a.data, x, y)
+            else:
+                y[:] = a @ x
+            x = y
+        return x
+
     def energy(self, x: np.ndarray) -> Union[float, np.ndarray]:
         """Thermal energy ``sum_e C_e x_e`` [J] above ambient."""
         return self.capacity @ np.asarray(x, dtype=float)

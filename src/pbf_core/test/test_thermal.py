@@ -364,3 +364,15 @@ def test_bad_thickness():
     for bad in ((0.04, 0.04), (0.04, -1.0, 0.04), (0.04, math.nan, 0.04), 'abc'):
         with pytest.raises(ValueError, match='thickness'):
             _model(thickness=bad)
+
+
+def test_cool_is_a_model_of_that_period():
+    m = ThermalModel((5, 4, 5), (0.2, 0.2, 0.04), DT, thickness=GRADED)
+    x = np.random.default_rng(4).random(m.num_states)
+    for tau in (5.6e-5, 1.1e-4, 7e-4):
+        ref = ThermalModel((5, 4, 5), (0.2, 0.2, 0.04), tau, thickness=GRADED)
+        np.testing.assert_allclose(m.cool(x, tau), ref.step(x), rtol=1e-13)
+        imp = ThermalModel((5, 4, 5), (0.2, 0.2, 0.04), DT, thickness=GRADED,
+                           scheme='implicit')
+        assert abs(imp.energy(imp.cool(x, tau)) / m.energy(m.cool(x, tau)) - 1) < 0.05
+    np.testing.assert_array_equal(m.cool(x, 0.0), x)
