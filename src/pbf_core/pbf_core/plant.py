@@ -83,7 +83,7 @@ allocation, :meth:`pbf_core.thermal.ThermalModel.step_sparse`; the uniform 25-la
 takes 3.6 ms), 0.1-0.2 ms of rendering: a real-time factor of ~0.8 (prism) and ~1.0 (largest
 half-ellipsoid layer), against ~0.13 before. What limits it now: the two model steps per
 frame (the two-part state; each step is two sparse products of ~130 k non-zeros), the
-renderer (a third to a half of the time) and per-layer set-up (~0.1 s: the sampling, two
+renderer (a third to a half of the time) and per-layer set-up (~0.15 s: the sampling, two
 masks, the model's assembly).
 
 Units: mm, s, W, K (rise over ambient).
