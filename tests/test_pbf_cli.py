@@ -1,0 +1,92 @@
+# Copyright 2026 PBF spatial control developers
+# SPDX-License-Identifier: Apache-2.0
+"""``pbf plan``, ``pbf job inspect`` and ``pbf analyze`` (issue 4, item 5)."""
+
+import json
+from pathlib import Path
+import subprocess
+import sys
+
+from pbf_core import jobfile
+from pbf_core.grid import VoxelGrid
+import pytest
+
+FIXTURE = (Path(__file__).resolve().parents[2] / 'shared' / 'fixtures' / 'scan_xml'
+           / 'third_party_scan_1.xml')
+if not FIXTURE.exists():  # the repository may be checked out elsewhere
+    FIXTURE = Path('/work/shared/fixtures/scan_xml/third_party_scan_1.xml')
+
+
+def pbf(*args: str, timeout: float = 300.0) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, '-m', 'pbf_tools.cli', *args], capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def one_line_error(res: subprocess.CompletedProcess) -> None:
+    assert res.returncode != 0
+    assert 'Traceback' not in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1, res.stderr
+
+
+def test_plan_writes_jobs_and_plan_json(tmp_path):
+    out = tmp_path / 'plan'
+    res = pbf('plan', '--part', 'half_ellipsoid', '--layers', '0:3', '--out', str(out))
+    assert res.returncode == 0, res.stderr
+    info = json.loads((out / 'plan.json').read_text())
+    grid = VoxelGrid.from_dict(info['grid'])
+    assert grid.voxel_size == 0.5 and grid.num_voxels > 0
+    assert [row['layer'] for row in info['layers']] == [0, 1, 2]
+    for row in info['layers']:
+        xml = out / f'scan_{row["layer"]}.xml'
+        assert (out / f'scan_{row["layer"]}.rtc5').is_file()
+        job = jobfile.read_job(xml, strict=True)
+        assert job.layer_num == row['layer']
+        assert jobfile.job_samples(job, 2000.0).num_samples == row['num_samples']
+    # 67 degrees of rotation per layer.
+    angles = [row['hatch_angle'] for row in info['layers']]
+    assert angles[1] == pytest.approx((angles[0] + 67.0) % 180.0)
+
+
+def test_job_inspect_json_of_own_job(tmp_path):
+    pbf('plan', '--part', 'prism', '--layers', '0:1', '--out', str(tmp_path))
+    res = pbf('job', 'inspect', str(tmp_path / 'scan_0.xml'), '--strict', '--json')
+    assert res.returncode == 0, res.stderr
+    info = json.loads(res.stdout)
+    for key in ('layer', 'num_paths', 'num_segments', 'num_marks', 'num_jumps',
+                'mark_length_mm', 'num_samples', 'power_min', 'power_max', 'problems'):
+        assert key in info
+    assert info['problems'] == [] and info['power_min'] == info['power_max'] == 250.0
+    assert info['num_samples'] == int(info['mark_length_mm'] / 0.4)
+
+
+def test_job_inspect_third_party_fixture():
+    strict = pbf('job', 'inspect', str(FIXTURE), '--strict')
+    one_line_error(strict)
+    assert 'line' in strict.stderr and 'Path' in strict.stderr
+    lenient = pbf('job', 'inspect', str(FIXTURE), '--json')
+    assert lenient.returncode == 0, lenient.stderr
+    info = json.loads(lenient.stdout)
+    assert info['num_paths'] == 5
+    assert any('SegStyle' in p for p in info['problems'])
+
+
+def test_analyze_prism_full_row_rank():
+    res = pbf('analyze', '--part', 'prism', '--layer', '0', '--json', timeout=600)
+    assert res.returncode == 0, res.stderr
+    info = json.loads(res.stdout)
+    for key in ('num_samples', 'num_voxels', 'empty_voxels', 'rank_G_s', 'G_s_full_row_rank',
+                'D_L_diagonally_dominant', 'D_L_dominance_margin', 'G_s_diagonally_dominant',
+                'G_s_dominance_margin', 'worst_adjacent_ratio', 'theorem3_holds'):
+        assert key in info
+    assert info['G_s_full_row_rank'] and info['rank_G_s'] == info['num_voxels']
+    assert info['num_samples'] == 1255 and info['empty_voxels'] == 0
+
+
+def test_bad_arguments_and_files(tmp_path):
+    one_line_error(pbf('plan', '--part', 'cube', '--layers', '0:1', '--out', str(tmp_path)))
+    one_line_error(pbf('plan', '--part', 'prism', '--layers', '5:2', '--out', str(tmp_path)))
+    one_line_error(pbf('job', 'inspect', str(tmp_path / 'missing.xml')))
+    bad = tmp_path / 'bad.xml'
+    bad.write_text('<Layer><Header>')
+    one_line_error(pbf('job', 'inspect', str(bad)))
+    one_line_error(pbf('analyze', '--part', 'prism', '--layer', '999'))
