@@ -87,7 +87,10 @@ class SilcNode(Node):
             self.get_logger().info(
                 f'resumed from {self.state_dir}: last map layer {st.last_layer}, '
                 f'republishing the table for layer {st.table_layer}')
-            self.publish(self.controller.table())
+            table = self.controller.table()
+            # A kill between the state save and this file would otherwise leave it missing.
+            self.save_table(table, st.reference)
+            self.publish(table)
         else:
             self.get_logger().info(f'fresh controller (state in {self.state_dir})')
 
@@ -122,11 +125,7 @@ class SilcNode(Node):
             return
         self.controller.save(self.state_dir)
         table = update.table
-        if self.output_dir is not None:
-            metrics.save_power_npz(
-                metrics.power_npz_path(self.output_dir, table.layer), table.power, table.layer,
-                table.grid, table.nominal_power, table.min_power, table.max_power,
-                reference=update.reference)
+        self.save_table(table, update.reference)
         self.publish(table)
         ref = 'unknown' if update.reference is None else f'{update.reference:.2f}'
         self.get_logger().info(
@@ -134,6 +133,15 @@ class SilcNode(Node):
             f'rms error {update.error_rms:.2f}, max change {update.max_abs_change:.2f} W, '
             f"{'control' if update.controlled else 'open loop'} -> table for layer "
             f'{table.layer}' + (f' ({update.note})' if update.note else ''))
+
+    def save_table(self, table, reference) -> None:
+        """Write ``power_<layer>.npz`` of a table to ``output_dir`` (if one is set)."""
+        if self.output_dir is None or table.grid is None:
+            return
+        metrics.save_power_npz(
+            metrics.power_npz_path(self.output_dir, table.layer), table.power, table.layer,
+            table.grid, table.nominal_power, table.min_power, table.max_power,
+            reference=reference)
 
     def publish(self, table) -> None:
         """Publish a core power table."""
