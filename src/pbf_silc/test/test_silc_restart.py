@@ -15,6 +15,7 @@ import signal
 import time
 
 import numpy as np
+from pbf_core import metrics
 from pbf_core.grid import VoxelGrid
 from pbf_interfaces.msg import PowerTable, VoxelMap
 from pbf_silc import qos
@@ -220,6 +221,9 @@ def test_kill_during_layer(reference, domain, tmp_path, when):
         run.kill9(proc)
         # What a crash in the middle of saving leaves behind: a partial temporary file.
         (run.state_dir / '.silc_state.json.999999.tmp').write_bytes(state.read_bytes()[:40])
+        if when == 'state_saved':
+            # ... and a crash after the state save but before the table file was written.
+            metrics.power_npz_path(run.root / 'out', 4).unlink(missing_ok=True)
         t = now_ns()
         run.start()
         # Either the state of layer 3 was saved (the table for 4 is republished) or not (the
@@ -228,6 +232,12 @@ def test_kill_during_layer(reference, domain, tmp_path, when):
         np.testing.assert_array_equal(feeder.feed(4, run.group, t), reference[5])
         for lay, power, st in feeder.tables:
             np.testing.assert_array_equal(power, reference[lay], err_msg=f'table {lay}')
+        # Every published table is also in output_dir, as published.
+        for lay in range(1, LAYERS + 1):
+            saved = metrics.load_power_npz(metrics.power_npz_path(run.root / 'out', lay))
+            assert saved.layer == lay
+            np.testing.assert_array_equal(saved.power.astype(np.float32), reference[lay],
+                                          err_msg=f'power_{lay}.npz')
         run.stop()
     finally:
         run.stop()
