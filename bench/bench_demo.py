@@ -55,8 +55,8 @@ def run(name: str, args, out: Path) -> None:
                                                   '/pbf/job']):
         d = bag.deserialize(m)
         msgs.setdefault(m.topic, {})[d.layer] = d
-    done, tables, jobs = (msgs.get(t, {}) for t in ('/pbf/layer_done', '/pbf/power_table',
-                                                     '/pbf/job'))
+    topics = ('/pbf/layer_done', '/pbf/power_table', '/pbf/job')
+    done, tables, jobs = (msgs.get(t, {}) for t in topics)
     ctrl = [stamp(tables[k + 1]) - stamp(done[k]) for k in done if k + 1 in tables]
     bridge = [stamp(jobs[k]) - stamp(tables[k]) for k in tables if k in jobs]
     largest = max(rows, key=lambda r: r[1])

@@ -32,10 +32,9 @@ The window
 The thermal window covers the part's footprint over all layers plus ``margin``; elements
 are ``mesh_size`` wide; in z the window covers ``window_layers`` layers (default 25 layers,
 1 mm, so that heat is carried from track to track: DESIGN.md section 9) as graded cells
-(``z_cells='graded'``, :func:`graded_cells`): the top cell is the layer being scanned
-(40 um), the cells below it hold 2, 3, 5, 8, 6 layers. The explicit sub-step is then set
-by a thin cell over a thicker one, so a sample period takes 2 sub-steps over 6 cells instead
-of 5 over 25 (``z_cells='uniform'`` keeps one layer per cell). A cell is solid where the
+(``z_cells='graded'``, :func:`graded_cells`): the two top cells are single layers (40 um:
+the layer being scanned and the one below), the cells below them hold 2, 3, 5, 8, 5 layers,
+7 cells instead of 25 (``z_cells='uniform'`` keeps one layer per cell). A cell is solid where the
 part's section of the layer at (or just below) its centre contains the element's centre
 (the build plate, solid, below layer 0); powder is removed (``powder_mode='excluded'``:
 adiabatic part edges; loose powder conducts ~100 times less than the part). With a finite
@@ -63,13 +62,15 @@ Calibration, gain, hot regions (defaults; measured, see ``test_plant.py``)
 * local gain near 250 W with the background rising with power: 0.36 px/W (defaults),
   0.34 px/W (coarse) (200-300 W, short 3 mm tracks); at a fixed background the renderer
   alone gives 0.24 px/W;
-* prism, 0.5 mm voxels, layers 1-10: edge voxels / interior (depth 3) = 1.70 (defaults and
-  coarse); the apex (rightmost ten tracks) 115 px against 41-43 px interior. The hot regions
-  are the quantities most sensitive to the discretisation. On prism layer 0 alone: graded
-  default 1.62 (apex 102 px); graded with 4x the sub-steps 1.53; uniform 25 layers 1.43
-  (apex 90 px); uniform with 4x the sub-steps 1.39 (apex 88 px); the cells
-  ``(1, 1, 2, 3, 5, 8, 5)`` give 1.46 at 2.7x the default's thermal cost. The interior
-  (43.2 px) and the gain agree within 0.3 px and 0.01 px/W across all of these;
+* prism, 0.5 mm voxels: the hot regions are the quantities most sensitive to the
+  discretisation. Edge voxels / interior (depth 3) on prism layer 0: the default cells
+  ``(1, 1, 2, 3, 5, 8, 5)`` 1.46; a single top cell ``(1, 2, 3, 5, 8, 6)`` 1.62 (apex
+  102 px; 1.53 with 4x the sub-steps); uniform 25 layers 1.43 (apex 90 px); uniform with 4x
+  the sub-steps 1.39 (apex 88 px), the converged reference. The default costs ~2x the
+  single-top-cell window's thermal time for edges within ~5 % of the converged model
+  instead of ~15 % too hot. The interior (43.2 px) and the gain agree within 0.3 px and
+  0.01 px/W across all of these. In the demo (region means over layers 0-9): edge 68-70 px,
+  short-track region 64-69 px, interior 43 px;
 * half ellipsoid, 67 degree rotation: the layer mean falls as the mean track length grows
   (rank correlation -0.8 over layers 0-4, asserted <= -0.8: layers 1 and 2, 6.6 and 7.3 mm
   tracks, are within 0.3-0.7 px of each other and swap; the uniform window gives -0.9). The
@@ -77,12 +78,13 @@ Calibration, gain, hot regions (defaults; measured, see ``test_plant.py``)
   physics and the issue's acceptance: shorter tracks give the previous track less time to
   cool.
 
-Cost (``bench/bench_plant.py``, this 2-core machine): about 0.30 ms of thermal step per
-frame at the defaults (two steps of 2 explicit sub-steps over 53 x 53 x 6 elements, no
-allocation, :meth:`pbf_core.thermal.ThermalModel.step_sparse`; the uniform 25-layer window
-takes 3.6 ms), 0.1-0.2 ms of rendering: a real-time factor of ~0.8 (prism) and ~1.0 (largest
-half-ellipsoid layer), against ~0.13 before. What limits it now: the two model steps per
-frame (the two-part state; each step is two sparse products of ~130 k non-zeros), the
+Cost (``bench/bench_plant.py`` and the demo's plant log, this 2-core machine): about
+0.55 ms of thermal step per frame at the defaults (two steps of explicit sub-steps over
+53 x 53 x 7 elements, no allocation, :meth:`pbf_core.thermal.ThermalModel.step_sparse`; the
+single-top-cell window takes ~0.3 ms, the uniform 25-layer window 3.6 ms), 0.1-0.2 ms of
+rendering: a real-time factor of ~0.9 on the prism in the demo (~1.5 with the single top
+cell, ~0.13 uniform; all lower when the machine is loaded). What limits it: the two model
+steps per frame (the two-part state; each step is two sparse products of ~130 k non-zeros), the
 renderer (a third to a half of the time) and per-layer set-up (~0.15 s: the sampling, two
 masks, the model's assembly).
 
@@ -115,13 +117,13 @@ GRADING_RATIO = 1.6
 
 
 def graded_cells(layers: int, ratio: float = GRADING_RATIO) -> Tuple[int, ...]:
-    """Layer counts of a graded window, top cell first: ``1, 2, 3, 5, 8, ...``.
+    """Layer counts of a graded window, top cell first: ``1, 1, 2, 3, 5, 8, ...``.
 
-    The top cell is a single layer (the one being scanned); each next one is ``ratio`` times
-    the one above it, rounded (at least one layer more), until ``layers`` are used; a
-    remainder of at least half the last cell is a cell of its own, a smaller one joins the
-    last cell. 25 layers give
-    ``(1, 2, 3, 5, 8, 6)``, 12 give ``(1, 2, 3, 6)``.
+    The two top cells are single layers (the one being scanned and the one below); each next
+    one is ``ratio`` times the one above it, rounded (at least one layer more), until
+    ``layers`` are used; a remainder of at least half the last cell is a cell of its own, a
+    smaller one joins the last cell. 25 layers give ``(1, 1, 2, 3, 5, 8, 5)``, 12 give
+    ``(1, 1, 2, 3, 5)``.
 
     Parameters
     ----------
@@ -137,7 +139,10 @@ def graded_cells(layers: int, ratio: float = GRADING_RATIO) -> Tuple[int, ...]:
     layers = int(layers)
     if layers < 1:
         raise ValueError(f'layers must be >= 1, got {layers!r}')
-    cells = [1]
+    # Two single-layer cells on top: the layer being scanned and the one below it, into which
+    # the track's heat goes first. With one (1, 2, 3, 5, 8, 6) edges ran ~15 % hotter than on
+    # the converged uniform window; with two, within ~5 % (edge/interior 1.46 against 1.39).
+    cells = [1, 1][:layers]
     while sum(cells) < layers:
         nxt = max(int(round(cells[-1] * ratio)), cells[-1] + 1)
         rest = layers - sum(cells)

@@ -40,6 +40,24 @@ def _part_check(value: str) -> Optional[str]:
     return f'part must be prism, half_ellipsoid or an existing STL file, got {value!r}'
 
 
+def _z_cells(value: str):
+    """Return PlantConfig.z_cells of the parameter: a name or comma-separated layer counts."""
+    if value in plant.Z_CELLS:
+        return value
+    return tuple(int(c) for c in value.split(','))
+
+
+def _z_cells_check(value: str) -> Optional[str]:
+    try:
+        cells = _z_cells(value)
+    except ValueError:
+        cells = None
+    if cells is None or (isinstance(cells, tuple) and min(cells, default=0) < 1):
+        return (f"z_cells must be one of {', '.join(plant.Z_CELLS)} or comma-separated "
+                f'positive layer counts (top first), got {value!r}')
+    return None
+
+
 PARAMS = (
     Param('part', 'prism', 'part being built (its sections give the solid/powder mask): '
           'prism, half_ellipsoid or an STL file', check=_part_check, read_only=True),
@@ -52,6 +70,10 @@ PARAMS = (
           0.01, 1.0, read_only=True),
     Param('window_layers', _DEFAULT.window_layers, 'layers in the thermal window (L)', 1, 400,
           read_only=True),
+    Param('z_cells', _DEFAULT.z_cells if isinstance(_DEFAULT.z_cells, str)
+          else ','.join(map(str, _DEFAULT.z_cells)),
+          'layers per window cell in z, top first: graded, uniform or e.g. 1,1,2,3,5,8,5 '
+          '(summing to window_layers)', check=_z_cells_check, read_only=True),
     Param('margin', _DEFAULT.margin, 'window margin around the part footprint [mm]', 0.0,
           10.0, read_only=True),
     Param('mask_kind', _DEFAULT.mask_kind, 'laser mask of the thermal model',
@@ -94,6 +116,7 @@ class SimPlant(Node):
         base = plant.PlantConfig()
         self.config = replace(
             base, mesh_size=v['mesh_size'], window_layers=v['window_layers'],
+            z_cells=_z_cells(v['z_cells']),
             margin=v['margin'], material=MATERIALS[v['material']],
             absorptivity=v['absorptivity'], mask_kind=v['mask_kind'],
             recoat_time=v['recoat_time'] or None,

@@ -1,0 +1,145 @@
+# Copyright 2026 PBF spatial control developers
+# SPDX-License-Identifier: Apache-2.0
+"""Voxelizer node capacity over DDS and layer-end latency (issue 6 benchmark).
+
+A voxelizer node runs in its own process (``ros2 run pbf_voxelizer voxelizer_node``); this
+process publishes, for each of a few half-ellipsoid layers (the largest one first), the
+layer's LayerJob, all its frames as fast as the publisher can (RELIABLE + KEEP_ALL, bytes
+prebuilt) and its LayerDone, then waits for the VoxelMap. Reported:
+
+* ``voxelizer_node_fps``: frames per second from the first frame to the map, over all
+  layers, with zero loss required (``samples_received == samples_expected``); baseline the
+  2 kHz camera, ``ratio`` = capacity / camera rate (target >= 5, i.e. 10,000 frames/s);
+* ``voxelizer_node_cpu_per_1000_frames``: CPU seconds (user + system, from /proc) the node
+  spent per 1,000 frames; baseline the 0.5 s that 1,000 frames last at 2 kHz;
+* ``voxelizer_layer_end_ms``: LayerDone published -> VoxelMap received for the largest
+  layer; baseline the 100 ms target.
+"""
+
+import hashlib
+import json
+import os
+from pathlib import Path
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+
+def emit(name, value, unit, baseline, ratio):
+    print(json.dumps({'name': name, 'value': value, 'unit': unit, 'baseline': baseline,
+                      'ratio': ratio}), flush=True)
+
+
+def cpu_seconds(pid: int) -> float:
+    fields = Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
+
+
+def main() -> None:
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.serialization import serialize_message
+    from rclpy.signals import SignalHandlerOptions
+
+    from pbf_core import jobfile
+    from pbf_core.geometry import half_ellipsoid
+    from pbf_core.scanpath import part_grid, plan_layer, ScanParams
+    from pbf_interfaces.msg import LayerDone, LayerJob, MeltPoolFrame, VoxelMap
+    from pbf_tools.conversions import frame_msg, grid_to_msg
+    from pbf_tools.procs import allocate_domain, ProcessGroup
+    from pbf_tools.qos import LATCHED_QOS, STREAM_QOS
+
+    part = half_ellipsoid()
+    scan = ScanParams(voxel_size=0.5)
+    grid = part_grid(part, 0.5, 1.0)
+    layers = [part.largest_layer()] + [1, 2, 3, 4]
+    domain = allocate_domain()
+    tmp = Path(tempfile.mkdtemp(prefix='bench_vox_'))
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain.domain_id),
+               ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    group = ProcessGroup(tmp / 'logs', env)
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=domain.domain_id,
+               signal_handler_options=SignalHandlerOptions.NO)
+    node = rclpy.create_node('bench_voxelizer', context=ctx)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    maps = {}
+    node.create_subscription(VoxelMap, '/pbf/voxel_map', lambda m: maps.update({m.layer: m}),
+                             LATCHED_QOS)
+    pub_job = node.create_publisher(LayerJob, '/pbf/job', LATCHED_QOS)
+    pub_frame = node.create_publisher(MeltPoolFrame, '/pbf/melt_pool', STREAM_QOS)
+    pub_done = node.create_publisher(LayerDone, '/pbf/layer_done', LATCHED_QOS)
+    rng = np.random.default_rng(0)
+    try:
+        proc = group.start('voxelizer', ['ros2', 'run', 'pbf_voxelizer', 'voxelizer_node',
+                                         '--ros-args', '-p', f'output_dir:={tmp / "layers"}'])
+        deadline = time.monotonic() + 60
+        while pub_frame.get_subscription_count() < 1 or pub_job.get_subscription_count() < 1:
+            ex.spin_once(timeout_sec=0.1)
+            if time.monotonic() > deadline or proc.popen.poll() is not None:
+                raise SystemExit('voxelizer did not subscribe')
+        total_frames = 0
+        busy = 0.0
+        cpu0 = cpu_seconds(proc.popen.pid)
+        latency = None
+        for layer in layers:
+            plan = plan_layer(part, layer, scan, grid)
+            path = tmp / f'scan_{layer}.xml'
+            sha = jobfile.write_job(plan, np.full(grid.num_voxels, 250.0), path)
+            pub_job.publish(LayerJob(layer=layer, job_path=str(path), sha256=sha,
+                                     num_samples=plan.num_samples, sample_rate=2000.0,
+                                     grid=grid_to_msg(grid)))
+            frames = [serialize_message(frame_msg(
+                layer, k, (rng.random((64, 64)) * 120).astype(np.uint8)))
+                for k in range(plan.num_samples)]
+            # The job must be read before the clock starts: wait until its log line.
+            log = tmp / 'logs' / 'voxelizer.log'
+            t_wait = time.monotonic() + 30
+            while f'layer {layer}: expecting' not in log.read_text():
+                ex.spin_once(timeout_sec=0.05)
+                if time.monotonic() > t_wait:
+                    raise SystemExit(f'voxelizer did not read the job of layer {layer}')
+            t0 = time.perf_counter()
+            for raw in frames:
+                pub_frame.publish(raw)
+            t_done = time.perf_counter()
+            pub_done.publish(LayerDone(layer=layer, samples_sent=plan.num_samples,
+                                       job_sha256=sha))
+            t_wait = time.monotonic() + 120
+            while layer not in maps:
+                ex.spin_once(timeout_sec=0.01)
+                if time.monotonic() > t_wait:
+                    raise SystemExit(f'no map for layer {layer}')
+            t1 = time.perf_counter()
+            m = maps[layer]
+            if m.samples_received != m.samples_expected:
+                raise SystemExit(f'layer {layer}: lost frames: {m.samples_received} of '
+                                 f'{m.samples_expected}')
+            if latency is None:
+                latency = t1 - t_done
+            busy += t1 - t0
+            total_frames += plan.num_samples
+        cpu = cpu_seconds(proc.popen.pid) - cpu0
+        fps = total_frames / busy
+        emit('voxelizer_node_fps', round(fps), 'frames/s', 2000, round(fps / 2000, 2))
+        per_k = cpu / total_frames * 1000
+        emit('voxelizer_node_cpu_per_1000_frames', round(per_k, 4), 's', 0.5,
+             round(per_k / 0.5, 3))
+        emit('voxelizer_layer_end_ms', round(1e3 * latency, 1), 'ms', 100.0,
+             round(1e3 * latency / 100.0, 3))
+    finally:
+        group.stop_all()
+        ex.shutdown()
+        node.destroy_node()
+        ctx.try_shutdown()
+        domain.release()
+
+
+if __name__ == '__main__':
+    sys.exit(main())
