@@ -6,7 +6,7 @@ The engine behind ``ros2 bag record|play|info`` and the ``pbf`` tools that reuse
 - :func:`record` subscribes raw (serialized CDR, no deserialization) with each topic's
   publisher QoS adapted as rosbag2 does (RELIABLE + KEEP_ALL for streams such as
   ``/pbf/melt_pool``, TRANSIENT_LOCAL where every publisher latches), on an
-  ``EventsExecutor``; a writer thread appends to the bag. Message definitions (custom
+  single-threaded executor; a writer thread appends to the bag. Message definitions (custom
   ``pbf_interfaces`` types included, read from their .msg files) are stored as MCAP
   schemas in ``ros2msg`` encoding and the offered QoS profiles in the metadata.
 - :func:`play` republishes the serialized messages in recorded order at recorded timing
@@ -331,7 +331,7 @@ def record(
     import rclpy
     from rclpy.context import Context
     from rclpy.executors import ExternalShutdownException
-    from rclpy.experimental import EventsExecutor
+    from rclpy.executors import SingleThreadedExecutor
     from rclpy.signals import SignalHandlerOptions
 
     from pbf_tools.ros2cli.common import CliError, get_message_class, hidden
@@ -353,7 +353,11 @@ def record(
                        signal_handler_options=SignalHandlerOptions.NO)
         node = rclpy.create_node(node_name, context=context, enable_rosout=False,
                                  start_parameter_services=False)
-        executor = EventsExecutor(context=context)
+        # Not the EventsExecutor: the recorder adds subscriptions while it spins, and a
+        # subscription added to a spinning EventsExecutor was seen here to deliver nothing
+        # (a bag with no LayerJob under load). The wait set of the single-threaded executor
+        # is rebuilt on every spin_once.
+        executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
         thread.start()
 
