@@ -67,10 +67,17 @@ def run(name: str, args, out: Path) -> None:
          round(transport / scan, 3))
     emit(f'{name}_controller_s', round(sum(ctrl) + sum(bridge), 3), 's', round(scan, 2),
          round((sum(ctrl) + sum(bridge)) / scan, 4))
-    if k_big in done and k_big + 1 in tables:
-        lat = stamp(tables[k_big + 1]) - stamp(done[k_big])
-        emit(f'{name}_layer_end_latency_largest_ms', round(1e3 * lat, 1), 'ms', 100.0,
-             round(1e3 * lat / 100.0, 3))
+    # LayerDone -> PowerTable: voxelizer finishing the frames still queued, its map and npz,
+    # SILC's update, state and table files (each with fsync). Layer 0 also pays start-up.
+    lat = {k: stamp(tables[k + 1]) - stamp(done[k]) for k in done if k + 1 in tables}
+    if k_big in lat:
+        emit(f'{name}_layer_end_latency_largest_ms', round(1e3 * lat[k_big], 1), 'ms', 100.0,
+             round(1e3 * lat[k_big] / 100.0, 3))
+    later = sorted(v for k, v in lat.items() if k > 0)
+    if later:
+        med = later[len(later) // 2]
+        emit(f'{name}_layer_end_latency_median_ms', round(1e3 * med, 1), 'ms', 100.0,
+             round(1e3 * med / 100.0, 3))
 
 
 def main() -> None:
