@@ -16,11 +16,9 @@ prebuilt) and its LayerDone, then waits for the VoxelMap. Reported:
   layer; baseline the 100 ms target.
 """
 
-import hashlib
 import json
 import os
 from pathlib import Path
-import subprocess
 import sys
 import tempfile
 import time
