@@ -32,6 +32,14 @@ LATCHED_QOS = QoSProfile(
     reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
+#: Subscriptions to the latched per-layer topics: a few samples deep, so that two layers
+#: arriving back to back (a bag replay) are both delivered.
+LATCHED_SUB_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=10,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
 #: ``ros2 topic echo`` / ``hz`` base profile (ros2cli's ``sensor_data`` default, depth 5);
 #: reliability and durability are then adapted to the publishers found.
 ECHO_QOS = QoSProfile(
