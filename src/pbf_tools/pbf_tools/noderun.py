@@ -1,5 +1,6 @@
 """The ``main()`` of every node of the workspace (the Jazzy demo_nodes_py pattern)."""
 
+import signal
 import sys
 from typing import Callable, List, Optional
 
@@ -26,6 +27,14 @@ def run_node(name: str, make_node: Callable[[], Node], args: Optional[List[str]]
     executor : callable, optional
         Builds the executor (default ``SingleThreadedExecutor``).
     """
+    interrupted = []
+
+    def on_sigint(signum, frame):
+        interrupted.append(signum)
+        raise KeyboardInterrupt
+
+    # Installed before rclpy.init, whose signal handler calls it after its own.
+    previous = signal.signal(signal.SIGINT, on_sigint)
     rclpy.init(args=args)
     node = None
     code = 0
@@ -36,7 +45,14 @@ def run_node(name: str, make_node: Callable[[], Node], args: Optional[List[str]]
         # spin_once in a loop, never spin(): rclpy 7.1.6's EventsExecutor.spin() delivers no
         # messages and ignores SIGINT/SIGTERM (measured here); spin_once(timeout) does both.
         while rclpy.ok():
-            ex.spin_once(timeout_sec=0.2)
+            try:
+                ex.spin_once(timeout_sec=0.2)
+            except Exception:  # noqa: B902 - re-raised unless it is a Ctrl-C in disguise
+                # A SIGINT that lands while a message is taken surfaces from pybind11 as
+                # RuntimeError ('Unable to convert call argument ...'), not KeyboardInterrupt.
+                if not interrupted:
+                    raise
+                break
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except ValueError as exc:
@@ -46,5 +62,6 @@ def run_node(name: str, make_node: Callable[[], Node], args: Optional[List[str]]
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+        signal.signal(signal.SIGINT, previous)
     if code:
         raise SystemExit(code)
