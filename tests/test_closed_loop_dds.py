@@ -129,7 +129,9 @@ def loop(tmp_path, monkeypatch):
             'output_dir': tmp_path / 'layers'}))
         group.start('sim_plant', node_cmd('pbf_sim_plant', 'sim_plant_node', {
             'part': 'prism', 'mesh_size': 0.2, 'window_layers': 4, 'max_power': 400.0,
-            'wait_for_subscribers': 2, 'wait_timeout': 60.0}))
+            # Frames paced at the camera rate: a burst of a whole layer at once overflows the
+            # monitor's transport, and a lost LayerDone is replaced (depth 1) before repair.
+            'wait_for_subscribers': 2, 'wait_timeout': 60.0, 'realtime': True}))
         # The bridge publishes layer 0 as it starts, and the next job follows as soon as the
         # loop has run it: a late subscriber of a depth-1 latched topic would see only the
         # newest. So: every node up and matched with the monitor first; then the bridge;
@@ -215,4 +217,6 @@ def test_four_layers_close_the_loop_over_dds(loop):
         assert proc.popen.poll() is not None, proc.name
         with pytest.raises(ProcessLookupError):
             os.killpg(proc.popen.pid, 0)
-    assert all(code in (0, -2, 130) for code in codes.values()), codes
+    bad = {p.name: (codes[p.name], tail(p.log_path)) for p in group.procs
+           if codes[p.name] not in (0, -2, 130)}
+    assert not bad, bad
