@@ -196,8 +196,10 @@ class ScannerBridge(Node):
                                 max_power=v['max_power'],
                                 power_resolution=v['power_resolution'])
         xml = self.job_dir / f'scan_{layer}.xml'
-        sha = jobfile.save_job(job, xml)
+        # The RTC5 list first, the SCAN XML (the file the LayerJob names) last: a crash in
+        # between leaves a new list beside the old job, never a new job beside an old list.
         rtc5.write_rtc5(job, self.job_dir / f'scan_{layer}.rtc5')
+        sha = jobfile.save_job(job, xml)
         msg = LayerJob(layer=layer, job_path=str(xml), sha256=sha,
                        num_samples=plan.num_samples, sample_rate=float(v['sample_rate']),
                        grid=grid_to_msg(self.grid))
