@@ -177,7 +177,7 @@ class Monitor:
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.signals import SignalHandlerOptions
 
-        from .qos import LATCHED_QOS
+        from .qos import LATCHED_SUB_QOS
         self.rclpy = rclpy
         self.context = Context()
         rclpy.init(context=self.context, domain_id=domain_id,
@@ -190,7 +190,7 @@ class Monitor:
         self.tables: Dict[int, Any] = {}
         self.done: Dict[int, Any] = {}
         self.new_maps: List[int] = []
-        qos = LATCHED_QOS
+        qos = LATCHED_SUB_QOS
         self.node.create_subscription(VoxelMap, '/pbf/voxel_map', self._on_map, qos)
         self.node.create_subscription(PowerTable, '/pbf/power_table', self._on_table, qos)
         self.node.create_subscription(LayerDone, '/pbf/layer_done', self._on_done, qos)
