@@ -8,11 +8,11 @@ same SingleThreadedExecutor, with bounded ``spin_once`` loops. The written job i
 with the strict reader and compared with the job of the expected safe table.
 """
 
+from contextlib import closing
 import hashlib
 import math
 import os
 from pathlib import Path
-import sys
 import time
 
 import numpy as np
@@ -23,85 +23,23 @@ from pbf_interfaces.msg import LayerDone, LayerJob, PowerTable
 from pbf_scanner_bridge import qos
 from pbf_scanner_bridge.node import ScannerBridge
 from pbf_tools.conversions import power_table_msg, to_float32_array
-from pbf_tools.procs import allocate_domain
+from pbf_tools.testing import LogRecorder, private_domain, record_log, RosHarness
 import pytest
-import rclpy
-from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
-from rclpy.parameter import Parameter
-from rclpy.signals import SignalHandlerOptions
 
 pytestmark = pytest.mark.ros
 
 NOMINAL, PMIN, PMAX, DMAX = 250.0, 150.0, 350.0, 25.0
 
 
-class LogRecorder:
-    """Stands in for a node's logger: records (level, message) and echoes it to stderr.
-
-    (Not forwarded: rclpy keys a logging call's severity and filters by its call site.)
-    """
-
-    def __init__(self, logger) -> None:
-        self.name = logger.name
-        self.lines = []
-
-    def _log(self, level, message, **kwargs):
-        self.lines.append((level, str(message)))
-        print(f'[{level.upper()}] [{self.name}]: {message}', file=sys.stderr)
-        return True
-
-    def debug(self, message, **kwargs):
-        return self._log('debug', message, **kwargs)
-
-    def info(self, message, **kwargs):
-        return self._log('info', message, **kwargs)
-
-    def warning(self, message, **kwargs):
-        return self._log('warning', message, **kwargs)
-
-    warn = warning
-
-    def error(self, message, **kwargs):
-        return self._log('error', message, **kwargs)
-
-    def fatal(self, message, **kwargs):
-        return self._log('fatal', message, **kwargs)
-
-    def find(self, level, text):
-        """Return the recorded messages of ``level`` that contain ``text``."""
-        return [m for lv, m in self.lines if lv == level and text in m]
-
-
-class Ros:
+class Ros(RosHarness):
     """A private context, an executor, and a peer node that feeds and watches the bridge."""
 
     def __init__(self, domain_id: int) -> None:
-        self.context = Context()
-        rclpy.init(context=self.context, domain_id=domain_id,
-                   signal_handler_options=SignalHandlerOptions.NO)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.nodes = []
-        self.peer = rclpy.create_node('bridge_test_peer', context=self.context)
-        self.add(self.peer)
+        super().__init__(domain_id, 'bridge_test_peer', spin_timeout=20.0)
         self.jobs = []
         self.table_pub = self.peer.create_publisher(PowerTable, 'pbf/power_table', qos.LATCHED)
         self.done_pub = self.peer.create_publisher(LayerDone, 'pbf/layer_done', qos.LATCHED)
         self.peer.create_subscription(LayerJob, 'pbf/job', self.jobs.append, qos.LATCHED_SUB)
-
-    def add(self, node):
-        self.nodes.append(node)
-        self.executor.add_node(node)
-        return node
-
-    def spin_until(self, cond, timeout: float = 20.0) -> bool:
-        """Spin until ``cond()`` holds; False after ``timeout`` s."""
-        deadline = time.monotonic() + timeout
-        while not cond():
-            if time.monotonic() > deadline:
-                return False
-            self.executor.spin_once(timeout_sec=0.05)
-        return True
 
     def job(self, layer: int, timeout: float = 20.0) -> LayerJob:
         """Return the LayerJob of ``layer`` (waiting for it, bounded)."""
@@ -109,23 +47,11 @@ class Ros:
             f'no job for layer {layer}; got {[j.layer for j in self.jobs]}'
         return [j for j in self.jobs if j.layer == layer][-1]
 
-    def close(self):
-        self.executor.shutdown(timeout_sec=1.0)
-        for node in self.nodes:
-            node.destroy_node()
-        self.context.try_shutdown()
-
 
 @pytest.fixture
 def ros(monkeypatch):
-    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    lock = allocate_domain()
-    r = Ros(lock.domain_id)
-    try:
+    with private_domain(monkeypatch) as lock, closing(Ros(lock.domain_id)) as r:
         yield r
-    finally:
-        r.close()
-        lock.release()
 
 
 def start_bridge(ros: Ros, job_dir: Path, **params):
@@ -134,12 +60,8 @@ def start_bridge(ros: Ros, job_dir: Path, **params):
               'nominal_power': NOMINAL, 'min_power': PMIN, 'max_power': PMAX,
               'max_change': DMAX}
     values.update(params)
-    node = ScannerBridge(context=ros.context, parameter_overrides=[
-        Parameter(k, value=v) for k, v in values.items()])
-    log = LogRecorder(node.get_logger())
-    node.get_logger = lambda: log
-    ros.add(node)
-    return node, log
+    node = ros.node(ScannerBridge, **values)
+    return node, record_log(node)
 
 
 def table_msg(bridge: ScannerBridge, layer: int, power) -> PowerTable:

@@ -9,11 +9,10 @@ LayerDones; every wait is a bounded ``spin_once`` loop. Frames of one publisher 
 order, so a bad job's frames, had there been any, would come before the valid job's.
 """
 
+from contextlib import closing
 import hashlib
 from pathlib import Path
 import re
-import sys
-import time
 
 import numpy as np
 from pbf_core import jobfile
@@ -23,13 +22,8 @@ from pbf_interfaces.msg import LayerDone, LayerJob, MeltPoolFrame
 from pbf_sim_plant import qos
 from pbf_sim_plant.node import SimPlant
 from pbf_tools.conversions import grid_to_msg
-from pbf_tools.procs import allocate_domain
+from pbf_tools.testing import private_domain, record_log, RosHarness
 import pytest
-import rclpy
-from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
-from rclpy.parameter import Parameter
-from rclpy.signals import SignalHandlerOptions
 
 pytestmark = pytest.mark.ros
 
@@ -38,53 +32,11 @@ SCAN = ScanParams(voxel_size=0.5, grid_margin=1.0)
 GRID = part_grid(PART, 0.5, 1.0)
 
 
-class LogRecorder:
-    """Stands in for a node's logger: records (level, message) and echoes it to stderr.
-
-    (Not forwarded: rclpy keys a logging call's severity and filters by its call site.)
-    """
-
-    def __init__(self, logger) -> None:
-        self.name = logger.name
-        self.lines = []
-
-    def _log(self, level, message, **kwargs):
-        self.lines.append((level, str(message)))
-        print(f'[{level.upper()}] [{self.name}]: {message}', file=sys.stderr)
-        return True
-
-    def debug(self, message, **kwargs):
-        return self._log('debug', message, **kwargs)
-
-    def info(self, message, **kwargs):
-        return self._log('info', message, **kwargs)
-
-    def warning(self, message, **kwargs):
-        return self._log('warning', message, **kwargs)
-
-    warn = warning
-
-    def error(self, message, **kwargs):
-        return self._log('error', message, **kwargs)
-
-    def fatal(self, message, **kwargs):
-        return self._log('fatal', message, **kwargs)
-
-    def errors(self):
-        """Return the recorded error messages."""
-        return [m for lv, m in self.lines if lv in ('error', 'fatal')]
-
-
-class Harness:
+class Harness(RosHarness):
     """A private context with the plant and a peer that feeds jobs and counts its output."""
 
     def __init__(self, domain_id: int) -> None:
-        self.context = Context()
-        rclpy.init(context=self.context, domain_id=domain_id,
-                   signal_handler_options=SignalHandlerOptions.NO)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.nodes = []
-        self.peer = self.add(rclpy.create_node('plant_test_peer', context=self.context))
+        super().__init__(domain_id, 'plant_test_peer', spin_timeout=30.0)
         self.frames = []
         self.done = []
         self.job_pub = self.peer.create_publisher(LayerJob, 'pbf/job', qos.LATCHED)
@@ -94,25 +46,9 @@ class Harness:
             qos.FRAMES)
         self.peer.create_subscription(LayerDone, 'pbf/layer_done', self.done.append,
                                       qos.LATCHED_SUB)
-        self.plant = self.add(SimPlant(context=self.context, parameter_overrides=[
-            Parameter('mesh_size', value=0.2), Parameter('window_layers', value=4),
-            Parameter('wait_for_subscribers', value=1), Parameter('wait_timeout', value=10.0)]))
-        self.log = LogRecorder(self.plant.get_logger())
-        self.plant.get_logger = lambda: self.log
-
-    def add(self, node):
-        self.nodes.append(node)
-        self.executor.add_node(node)
-        return node
-
-    def spin_until(self, cond, timeout: float = 30.0) -> bool:
-        """Spin until ``cond()`` holds; False after ``timeout`` s."""
-        deadline = time.monotonic() + timeout
-        while not cond():
-            if time.monotonic() > deadline:
-                return False
-            self.executor.spin_once(timeout_sec=0.05)
-        return True
+        self.plant = self.node(SimPlant, mesh_size=0.2, window_layers=4,
+                               wait_for_subscribers=1, wait_timeout=10.0)
+        self.log = record_log(self.plant)
 
     def refused(self, msg: LayerJob) -> str:
         """Publish a bad job; return the one error line the plant logs for it."""
@@ -141,23 +77,11 @@ class Harness:
             [(msg.layer, num_samples, msg.sha256)]
         assert self.log.errors()[e0:] == []
 
-    def close(self):
-        self.executor.shutdown(timeout_sec=1.0)
-        for node in self.nodes:
-            node.destroy_node()
-        self.context.try_shutdown()
-
 
 @pytest.fixture
 def harness(monkeypatch):
-    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    lock = allocate_domain()
-    h = Harness(lock.domain_id)
-    try:
+    with private_domain(monkeypatch) as lock, closing(Harness(lock.domain_id)) as h:
         yield h
-    finally:
-        h.close()
-        lock.release()
 
 
 def write_job(directory: Path, layer: int, power: float = 250.0, max_power: float = 350.0,

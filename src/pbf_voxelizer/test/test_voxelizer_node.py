@@ -10,7 +10,6 @@ expected map is built here from the plan's own sample-to-voxel registration.
 """
 
 from pathlib import Path
-import sys
 import time
 
 import numpy as np
@@ -20,15 +19,10 @@ from pbf_core.scanpath import part_grid, plan_layer, ScanParams
 from pbf_core.voxelize import load_layer_npz
 from pbf_interfaces.msg import LayerDone, LayerJob, MeltPoolFrame, VoxelMap
 from pbf_tools.conversions import frame_msg, grid_to_msg
-from pbf_tools.procs import allocate_domain
+from pbf_tools.testing import private_domain, record_log, RosHarness
 from pbf_voxelizer import qos
 from pbf_voxelizer.node import Voxelizer
 import pytest
-import rclpy
-from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
-from rclpy.parameter import Parameter
-from rclpy.signals import SignalHandlerOptions
 import scipy.sparse as sp
 
 pytestmark = pytest.mark.ros
@@ -37,43 +31,6 @@ PART = make_part('prism', layer_thickness=0.04)
 SCAN = ScanParams(voxel_size=0.5, grid_margin=1.0)
 GRID = part_grid(PART, 0.5, 1.0)
 H = W = 64
-
-
-class LogRecorder:
-    """Stands in for a node's logger: records (level, message) and echoes it to stderr.
-
-    (Not forwarded: rclpy keys a logging call's severity and filters by its call site.)
-    """
-
-    def __init__(self, logger) -> None:
-        self.name = logger.name
-        self.lines = []
-
-    def _log(self, level, message, **kwargs):
-        self.lines.append((level, str(message)))
-        print(f'[{level.upper()}] [{self.name}]: {message}', file=sys.stderr)
-        return True
-
-    def debug(self, message, **kwargs):
-        return self._log('debug', message, **kwargs)
-
-    def info(self, message, **kwargs):
-        return self._log('info', message, **kwargs)
-
-    def warning(self, message, **kwargs):
-        return self._log('warning', message, **kwargs)
-
-    warn = warning
-
-    def error(self, message, **kwargs):
-        return self._log('error', message, **kwargs)
-
-    def fatal(self, message, **kwargs):
-        return self._log('fatal', message, **kwargs)
-
-    def find(self, level, text):
-        """Return the recorded messages of ``level`` that contain ``text``."""
-        return [m for lv, m in self.lines if lv == level and text in m]
 
 
 class Layer:
@@ -122,16 +79,11 @@ class Layer:
         return order[c[order] > 0]
 
 
-class Harness:
+class Harness(RosHarness):
     """A private context with the voxelizer and a peer that feeds it and takes its maps."""
 
     def __init__(self, domain_id: int, out: Path, grace_period: float) -> None:
-        self.context = Context()
-        rclpy.init(context=self.context, domain_id=domain_id,
-                   signal_handler_options=SignalHandlerOptions.NO)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.nodes = []
-        self.peer = self.add(rclpy.create_node('voxelizer_test_peer', context=self.context))
+        super().__init__(domain_id, 'voxelizer_test_peer', spin_timeout=30.0)
         self.maps = []
         self.job_pub = self.peer.create_publisher(LayerJob, 'pbf/job', qos.LATCHED)
         self.done_pub = self.peer.create_publisher(LayerDone, 'pbf/layer_done', qos.LATCHED)
@@ -139,11 +91,8 @@ class Harness:
         self.peer.create_subscription(VoxelMap, 'pbf/voxel_map', self.maps.append,
                                       qos.LATCHED_SUB)
         self.out = out
-        self.vox = self.add(Voxelizer(context=self.context, parameter_overrides=[
-            Parameter('output_dir', value=str(out)),
-            Parameter('grace_period', value=grace_period)]))
-        self.log = LogRecorder(self.vox.get_logger())
-        self.vox.get_logger = lambda: self.log
+        self.vox = self.node(Voxelizer, output_dir=str(out), grace_period=grace_period)
+        self.log = record_log(self.vox)
         self.published = []
         real = self.vox.pub.publish
         self.vox.pub.publish = lambda msg: (self.published.append(msg.layer), real(msg))[1]
@@ -158,20 +107,6 @@ class Harness:
             self.taken += 1
             callback(msg)
         return counted
-
-    def add(self, node):
-        self.nodes.append(node)
-        self.executor.add_node(node)
-        return node
-
-    def spin_until(self, cond, timeout: float = 30.0) -> bool:
-        """Spin until ``cond()`` holds; False after ``timeout`` s."""
-        deadline = time.monotonic() + timeout
-        while not cond():
-            if time.monotonic() > deadline:
-                return False
-            self.executor.spin_once(timeout_sec=0.05)
-        return True
 
     def job(self, layer: Layer) -> None:
         """Publish a layer's job and wait until the voxelizer has prepared it."""
@@ -196,29 +131,21 @@ class Harness:
             f'no map of layer {layer}'
         return [m for m in self.maps if m.layer == layer][0]
 
-    def close(self):
-        self.executor.shutdown(timeout_sec=1.0)
-        for node in self.nodes:
-            node.destroy_node()
-        self.context.try_shutdown()
-
 
 @pytest.fixture
 def make(monkeypatch, tmp_path):
-    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    lock = allocate_domain()
     made = []
+    with private_domain(monkeypatch) as lock:
 
-    def factory(grace_period=30.0):
-        h = Harness(lock.domain_id, tmp_path / 'layers', grace_period)
-        made.append(h)
-        return h
-    try:
-        yield factory
-    finally:
-        for h in made:
-            h.close()
-        lock.release()
+        def factory(grace_period=30.0):
+            h = Harness(lock.domain_id, tmp_path / 'layers', grace_period)
+            made.append(h)
+            return h
+        try:
+            yield factory
+        finally:
+            for h in made:
+                h.close()
 
 
 def values(msg: VoxelMap) -> np.ndarray:
