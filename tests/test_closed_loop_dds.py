@@ -13,7 +13,6 @@ SIGTERM and SIGKILL after bounded waits (:class:`pbf_tools.procs.ProcessGroup`).
 import hashlib
 import os
 from pathlib import Path
-import time
 
 import numpy as np
 from pbf_core import jobfile
@@ -21,14 +20,11 @@ from pbf_core.voxelize import load_layer_npz
 from pbf_interfaces.msg import LayerDone, LayerJob, MeltPoolFrame, PowerTable, VoxelMap
 from pbf_tools.procs import allocate_domain, ProcessGroup, tail
 from pbf_tools.ros2cli.testing import ros2_cmd
+from pbf_tools.testing import RosHarness
 # The nodes' profiles: depth-10 latched subscriptions (several layers can queue up while
 # this process takes frames), keep-all frames.
 from pbf_voxelizer.qos import FRAMES, LATCHED_SUB
 import pytest
-import rclpy
-from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
-from rclpy.signals import SignalHandlerOptions
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -37,16 +33,11 @@ START = 2
 NOMINAL, PMIN, PMAX, DMAX = 250.0, 150.0, 350.0, 25.0
 
 
-class Monitor:
+class Monitor(RosHarness):
     """Takes the per-layer topics of the loop."""
 
     def __init__(self, domain_id: int) -> None:
-        self.context = Context()
-        rclpy.init(context=self.context, domain_id=domain_id,
-                   signal_handler_options=SignalHandlerOptions.NO)
-        self.node = rclpy.create_node('closed_loop_monitor', context=self.context)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
+        super().__init__(domain_id, 'closed_loop_monitor', spin_period=0.1)
         self.seen = {'job': {}, 'done': {}, 'map': {}, 'table': {}}
         self.repeats = []
         self.subs = {}
@@ -54,13 +45,13 @@ class Monitor:
                                  ('done', LayerDone, '/pbf/layer_done'),
                                  ('map', VoxelMap, '/pbf/voxel_map'),
                                  ('table', PowerTable, '/pbf/power_table')):
-            self.subs[key] = self.node.create_subscription(kind, topic, self._taker(key),
+            self.subs[key] = self.peer.create_subscription(kind, topic, self._taker(key),
                                                            LATCHED_SUB)
         self.frames = {}
 
     def watch_frames(self) -> None:
         """Subscribe to the frames too (a second frame subscriber, as the plant waits for)."""
-        self.node.create_subscription(MeltPoolFrame, '/pbf/melt_pool', self._on_frame,
+        self.peer.create_subscription(MeltPoolFrame, '/pbf/melt_pool', self._on_frame,
                                       FRAMES)
 
     def _on_frame(self, msg) -> None:
@@ -73,28 +64,24 @@ class Monitor:
             self.seen[key][msg.layer] = msg
         return take
 
-    def spin_until(self, cond, group: ProcessGroup, timeout: float, what: str) -> None:
+    def spin_while_alive(self, cond, group: ProcessGroup, timeout: float, what: str) -> None:
         """Spin until ``cond()``; fail with the log of a node that died, or on timeout."""
-        deadline = time.monotonic() + timeout
-        while not cond():
+        def cond_or_dead():
+            if cond():
+                return True
             dead = group.dead()
             assert dead is None, \
                 f'{dead.name} exited ({dead.popen.returncode}):\n{tail(dead.log_path)}'
-            assert time.monotonic() < deadline, \
-                f'{what} within {timeout} s; got ' + \
-                str({k: sorted(v) for k, v in self.seen.items()})
-            self.executor.spin_once(timeout_sec=0.1)
+            return False
+        assert self.spin_until(cond_or_dead, timeout), \
+            f'{what} within {timeout} s; got ' + \
+            str({k: sorted(v) for k, v in self.seen.items()})
 
     def ready(self, subscribers, publishers) -> bool:
         """Return True when the graph has the subscribers and this node the publishers."""
-        return (all(self.node.count_subscribers(t) >= n for t, n in subscribers.items())
+        return (all(self.peer.count_subscribers(t) >= n for t, n in subscribers.items())
                 and all(self.subs[k].get_publisher_count() >= n
                         for k, n in publishers.items()))
-
-    def close(self) -> None:
-        self.executor.shutdown(timeout_sec=1.0)
-        self.node.destroy_node()
-        self.context.try_shutdown()
 
 
 def node_cmd(pkg: str, exe: str, params: dict):
@@ -136,16 +123,16 @@ def loop(tmp_path, monkeypatch):
         # loop has run it: a late subscriber of a depth-1 latched topic would see only the
         # newest. So: every node up and matched with the monitor first; then the bridge;
         # then, once the monitor holds job 0, its frame subscription lets the plant start.
-        monitor.spin_until(lambda: monitor.ready(
+        monitor.spin_while_alive(lambda: monitor.ready(
             {'/pbf/voxel_map': 2, '/pbf/melt_pool': 1, '/pbf/job': 3, '/pbf/layer_done': 2},
             {'map': 1, 'done': 1, 'table': 1}), group, 60.0, 'the nodes did not subscribe')
         group.start('scanner_bridge', node_cmd('pbf_scanner_bridge', 'scanner_bridge_node', {
             **common, 'max_change': DMAX, 'num_layers': LAYERS, 'job_dir': tmp_path / 'jobs'}))
-        monitor.spin_until(lambda: 0 in monitor.seen['job'], group, 60.0, 'no job 0')
+        monitor.spin_while_alive(lambda: 0 in monitor.seen['job'], group, 60.0, 'no job 0')
         assert monitor.seen['done'] == {}
         monitor.watch_frames()
         seen = monitor.seen
-        monitor.spin_until(
+        monitor.spin_while_alive(
             lambda: (len(seen['map']) == LAYERS and LAYERS in seen['table']
                      and len(seen['job']) == LAYERS and len(seen['done']) == LAYERS
                      and all(len(monitor.frames.get(lay, ())) >= d.samples_sent

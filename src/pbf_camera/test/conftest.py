@@ -10,10 +10,10 @@ import os
 
 os.environ.setdefault('PYLON_CAMEMU', '2')
 
-from dataclasses import dataclass  # noqa: E402, I100
+from contextlib import closing, ExitStack  # noqa: E402, I100
+from dataclasses import dataclass  # noqa: E402
 from pathlib import Path  # noqa: E402
-import time  # noqa: E402
-from typing import Callable, List  # noqa: E402
+from typing import List  # noqa: E402
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
@@ -25,29 +25,20 @@ from pbf_core.scanpath import part_grid, plan_layer, ScanParams  # noqa: E402
 from pbf_interfaces.msg import LayerDone, LayerJob, MeltPoolFrame  # noqa: E402
 from pbf_interfaces.msg import PowerTable, VoxelMap  # noqa: E402
 from pbf_tools.conversions import grid_to_msg  # noqa: E402
-from pbf_tools.procs import allocate_domain  # noqa: E402
+from pbf_tools.testing import private_domain, RosHarness  # noqa: E402
 import pytest  # noqa: E402
-import rclpy  # noqa: E402
-from rclpy.context import Context  # noqa: E402
-from rclpy.executors import SingleThreadedExecutor  # noqa: E402
-from rclpy.parameter import Parameter  # noqa: E402
-from rclpy.signals import SignalHandlerOptions  # noqa: E402
 
 PLANT = plant.PlantConfig(mesh_size=0.2, window_layers=4)
 """A cheap plant (the sim plant node's parameters mesh_size 0.2, window_layers 4)."""
 
 
-class Ros:
+class Ros(RosHarness):
     """A private context on its own domain, an executor, and a peer that feeds and watches."""
 
+    close_reversed = True
+
     def __init__(self, domain_id: int) -> None:
-        self.domain_id = domain_id
-        self.context = Context()
-        rclpy.init(context=self.context, domain_id=domain_id,
-                   signal_handler_options=SignalHandlerOptions.NO)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.nodes = []
-        self.peer = self.add(rclpy.create_node('camera_test_peer', context=self.context))
+        super().__init__(domain_id, 'camera_test_peer', spin_timeout=20.0, spin_period=0.02)
         self.frames: List[MeltPoolFrame] = []
         self.dones: List[LayerDone] = []
         self.maps: List[VoxelMap] = []
@@ -61,25 +52,6 @@ class Ros:
                                       qos.LATCHED_SUB)
         self.peer.create_subscription(PowerTable, 'pbf/power_table', self.tables.append,
                                       qos.LATCHED_SUB)
-
-    def add(self, node):
-        self.nodes.append(node)
-        self.executor.add_node(node)
-        return node
-
-    def node(self, cls, **params):
-        """Build ``cls`` in this context with ``params`` as overrides and spin it here."""
-        return self.add(cls(context=self.context, parameter_overrides=[
-            Parameter(k, value=v) for k, v in params.items()]))
-
-    def spin_until(self, cond: Callable[[], bool], timeout: float = 20.0) -> bool:
-        """Spin until ``cond()`` holds; False after ``timeout`` s."""
-        deadline = time.monotonic() + timeout
-        while not cond():
-            if time.monotonic() > deadline:
-                return False
-            self.executor.spin_once(timeout_sec=0.02)
-        return True
 
     def wait_matched(self, camera, frame_subscribers: int, timeout: float = 10.0) -> None:
         """Wait until the camera's frame publisher sees its subscribers and the job reaches it."""
@@ -95,30 +67,17 @@ class Ros:
             f'no LayerDone for layer {layer}'
         return [d for d in self.dones if d.layer == layer][0]
 
-    def close(self) -> None:
-        self.executor.shutdown(timeout_sec=1.0)
-        for node in reversed(self.nodes):
-            node.destroy_node()
-        self.context.try_shutdown()
-
 
 @pytest.fixture
 def ros_factory(monkeypatch):
     """Return ``make()`` -> a new :class:`Ros` on a domain of its own (all closed after)."""
-    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    made = []
+    with ExitStack() as stack:
 
-    def make() -> Ros:
-        lock = allocate_domain()
-        made.append((Ros(lock.domain_id), lock))
-        return made[-1][0]
+        def make() -> Ros:
+            lock = stack.enter_context(private_domain(monkeypatch))
+            return stack.enter_context(closing(Ros(lock.domain_id)))
 
-    try:
         yield make
-    finally:
-        for r, lock in reversed(made):
-            r.close()
-            lock.release()
 
 
 @pytest.fixture
