@@ -127,6 +127,20 @@ def _count_true_rows(flat: np.ndarray) -> np.ndarray:
     return lanes.view(np.uint8).reshape(k, (words // chunk) * 8).sum(axis=1, dtype=np.int64)
 
 
+def _per_frame(frames: np.ndarray, threshold: int,
+               reduce: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
+    """Apply ``reduce`` to the ``(k, h * w)`` pixels of a stack; zeros for an empty stack.
+
+    ``threshold`` is checked and otherwise unused (the intensity features ignore it).
+    """
+    stack = as_frame_stack(frames)
+    _check_threshold(threshold)
+    k, h, w = stack.shape
+    if stack.size == 0:
+        return np.zeros(k)
+    return reduce(stack.reshape(k, h * w))
+
+
 def peak_intensity(frames: np.ndarray, threshold: int = DEFAULT_THRESHOLD) -> np.ndarray:
     """Peak intensity of each frame [DN]; ``threshold`` is accepted and unused.
 
@@ -142,12 +156,7 @@ def peak_intensity(frames: np.ndarray, threshold: int = DEFAULT_THRESHOLD) -> np
     numpy.ndarray
         float64 peak values, shape ``(k,)``.
     """
-    stack = as_frame_stack(frames)
-    _check_threshold(threshold)
-    k, h, w = stack.shape
-    if stack.size == 0:
-        return np.zeros(k)
-    return stack.reshape(k, h * w).max(axis=1).astype(np.float64)
+    return _per_frame(frames, threshold, lambda flat: flat.max(axis=1).astype(np.float64))
 
 
 def mean_intensity(frames: np.ndarray, threshold: int = DEFAULT_THRESHOLD) -> np.ndarray:
@@ -165,12 +174,7 @@ def mean_intensity(frames: np.ndarray, threshold: int = DEFAULT_THRESHOLD) -> np
     numpy.ndarray
         float64 mean values, shape ``(k,)``.
     """
-    stack = as_frame_stack(frames)
-    _check_threshold(threshold)
-    k, h, w = stack.shape
-    if stack.size == 0:
-        return np.zeros(k)
-    return stack.reshape(k, h * w).mean(axis=1, dtype=np.float64)
+    return _per_frame(frames, threshold, lambda flat: flat.mean(axis=1, dtype=np.float64))
 
 
 def blob_area(frames: np.ndarray, threshold: int = DEFAULT_THRESHOLD,
