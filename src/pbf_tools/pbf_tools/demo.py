@@ -188,12 +188,13 @@ class Monitor:
         self.layers_dir = layers_dir
         self.maps: Dict[int, Any] = {}
         self.tables: Dict[int, Any] = {}
-        self.done: Dict[int, Any] = {}
         self.new_maps: List[int] = []
         qos = LATCHED_SUB_QOS
         self.node.create_subscription(VoxelMap, '/pbf/voxel_map', self._on_map, qos)
         self.node.create_subscription(PowerTable, '/pbf/power_table', self._on_table, qos)
-        self.node.create_subscription(LayerDone, '/pbf/layer_done', self._on_done, qos)
+        # Not read: the subscription makes the monitor one of the layer_done listeners the
+        # demo waits for before the first job, like the voxelizer and the recorder.
+        self.node.create_subscription(LayerDone, '/pbf/layer_done', lambda msg: None, qos)
 
     def publishers(self) -> Dict[str, Any]:
         """Create and return publishers of the replay inputs (job, frames, layer done)."""
@@ -215,9 +216,6 @@ class Monitor:
 
     def _on_table(self, msg) -> None:
         self.tables[msg.layer] = msg
-
-    def _on_done(self, msg) -> None:
-        self.done[msg.layer] = msg
 
     def spin(self, timeout: float) -> None:
         """Handle what arrived, waiting at most ``timeout`` s for the first callback."""

@@ -60,7 +60,6 @@ class Voxelizer(Node):
         self.output_dir = Path(v['output_dir']).expanduser()
         self.output_dir.mkdir(parents=True, exist_ok=True)
         self.layers: Dict[int, LayerAccumulator] = {}
-        self.jobs: Dict[int, LayerJob] = {}
         self.done: Dict[int, LayerDone] = {}
         self.published: set = set()
         self.pending: Dict[int, List[MeltPoolFrame]] = {}
@@ -121,7 +120,6 @@ class Voxelizer(Node):
             self.pending.pop(layer, None)
             return
         self.layers[layer] = acc
-        self.jobs[layer] = msg
         for frame in self.pending.pop(layer, []):
             self.num_pending -= 1
             self.add(acc, frame)
@@ -186,7 +184,6 @@ class Voxelizer(Node):
             return
         result = acc.finish()
         self.published.add(layer)
-        self.jobs.pop(layer, None)
         done = self.done.pop(layer, None)
         save_layer_npz(result, self.output_dir)
         msg = voxel_map_msg(layer, result.grid, result.y_s, result.counts,
