@@ -7,13 +7,18 @@ process publishes, for each of a few half-ellipsoid layers (the largest one firs
 layer's LayerJob, all its frames as fast as the publisher can (RELIABLE + KEEP_ALL, bytes
 prebuilt) and its LayerDone, then waits for the VoxelMap. Reported:
 
-* ``voxelizer_node_fps``: frames per second from the first frame to the map, over all
-  layers, with zero loss required (``samples_received == samples_expected``); baseline the
-  2 kHz camera, ``ratio`` = capacity / camera rate (target >= 5, i.e. 10,000 frames/s);
+* ``voxelizer_node_fps``: frames per second from the first frame to the map, over the
+  layers after the first (sent as one burst each), with zero loss required
+  (``samples_received == samples_expected``); baseline the 2 kHz camera, ``ratio`` =
+  capacity / camera rate (target >= 5, i.e. 10,000 frames/s);
 * ``voxelizer_node_cpu_per_1000_frames``: CPU seconds (user + system, from /proc) the node
-  spent per 1,000 frames; baseline the 0.5 s that 1,000 frames last at 2 kHz;
+  spent per 1,000 frames of those burst layers; baseline the 0.5 s that 1,000 frames last
+  at 2 kHz;
 * ``voxelizer_layer_end_ms``: LayerDone published -> VoxelMap received for the largest
-  layer; baseline the 100 ms target.
+  layer, whose frames are sent at the camera's 2 kHz; baseline the 100 ms target;
+* ``layer_end_to_power_table_ms``: LayerDone published -> PowerTable received (voxelizer
+  map and npz, then a SILC node's update, state and table files) for the largest layer;
+  baseline the 100 ms target.
 """
 
 import json
@@ -46,7 +51,7 @@ def main() -> None:
     from pbf_core import jobfile
     from pbf_core.geometry import half_ellipsoid
     from pbf_core.scanpath import part_grid, plan_layer, ScanParams
-    from pbf_interfaces.msg import LayerDone, LayerJob, MeltPoolFrame, VoxelMap
+    from pbf_interfaces.msg import LayerDone, LayerJob, MeltPoolFrame, PowerTable, VoxelMap
     from pbf_tools.conversions import frame_msg, grid_to_msg
     from pbf_tools.procs import allocate_domain, ProcessGroup
     from pbf_tools.qos import LATCHED_QOS, STREAM_QOS
@@ -70,6 +75,10 @@ def main() -> None:
     maps = {}
     node.create_subscription(VoxelMap, '/pbf/voxel_map', lambda m: maps.update({m.layer: m}),
                              LATCHED_QOS)
+    tables = {}
+    node.create_subscription(PowerTable, '/pbf/power_table',
+                             lambda m: tables.update({m.layer: time.perf_counter()}),
+                             LATCHED_QOS)
     pub_job = node.create_publisher(LayerJob, '/pbf/job', LATCHED_QOS)
     pub_frame = node.create_publisher(MeltPoolFrame, '/pbf/melt_pool', STREAM_QOS)
     pub_done = node.create_publisher(LayerDone, '/pbf/layer_done', LATCHED_QOS)
@@ -77,15 +86,18 @@ def main() -> None:
     try:
         proc = group.start('voxelizer', ['ros2', 'run', 'pbf_voxelizer', 'voxelizer_node',
                                          '--ros-args', '-p', f'output_dir:={tmp / "layers"}'])
+        group.start('silc', ['ros2', 'run', 'pbf_silc', 'silc_node', '--ros-args', '-p',
+                             f'state_dir:={tmp / "silc"}', '-p', 'start_layer:=0'])
         deadline = time.monotonic() + 60
-        while pub_frame.get_subscription_count() < 1 or pub_job.get_subscription_count() < 1:
+        while (pub_frame.get_subscription_count() < 1 or pub_job.get_subscription_count() < 1
+               or node.count_publishers('/pbf/power_table') < 1):
             ex.spin_once(timeout_sec=0.1)
             if time.monotonic() > deadline or proc.popen.poll() is not None:
                 raise SystemExit('voxelizer did not subscribe')
         total_frames = 0
         busy = 0.0
-        cpu0 = cpu_seconds(proc.popen.pid)
-        latency = None
+        cpu = 0.0
+        latency = to_table = None
         for layer in layers:
             plan = plan_layer(part, layer, scan, grid)
             path = tmp / f'scan_{layer}.xml'
@@ -103,8 +115,15 @@ def main() -> None:
                 ex.spin_once(timeout_sec=0.05)
                 if time.monotonic() > t_wait:
                     raise SystemExit(f'voxelizer did not read the job of layer {layer}')
+            paced = layer == layers[0]
+            cpu0 = cpu_seconds(proc.popen.pid)
             t0 = time.perf_counter()
-            for raw in frames:
+            for k, raw in enumerate(frames):
+                if paced:
+                    # The latency layer runs at the camera's 2 kHz, as on the machine, so that
+                    # LayerDone -> map measures the layer end, not a backlog of queued frames.
+                    while time.perf_counter() < t0 + k / 2000.0:
+                        pass
                 pub_frame.publish(raw)
             t_done = time.perf_counter()
             pub_done.publish(LayerDone(layer=layer, samples_sent=plan.num_samples,
@@ -119,11 +138,17 @@ def main() -> None:
             if m.samples_received != m.samples_expected:
                 raise SystemExit(f'layer {layer}: lost frames: {m.samples_received} of '
                                  f'{m.samples_expected}')
-            if latency is None:
+            if paced:
                 latency = t1 - t_done
-            busy += t1 - t0
-            total_frames += plan.num_samples
-        cpu = cpu_seconds(proc.popen.pid) - cpu0
+                while layer + 1 not in tables:
+                    ex.spin_once(timeout_sec=0.01)
+                    if time.monotonic() > t_wait:
+                        raise SystemExit(f'no power table after layer {layer}')
+                to_table = tables[layer + 1] - t_done
+            if not paced:
+                busy += t1 - t0
+                total_frames += plan.num_samples
+                cpu += cpu_seconds(proc.popen.pid) - cpu0
         fps = total_frames / busy
         emit('voxelizer_node_fps', round(fps), 'frames/s', 2000, round(fps / 2000, 2))
         per_k = cpu / total_frames * 1000
@@ -131,6 +156,8 @@ def main() -> None:
              round(per_k / 0.5, 3))
         emit('voxelizer_layer_end_ms', round(1e3 * latency, 1), 'ms', 100.0,
              round(1e3 * latency / 100.0, 3))
+        emit('layer_end_to_power_table_ms', round(1e3 * to_table, 1), 'ms', 100.0,
+             round(1e3 * to_table / 100.0, 3))
     finally:
         group.stop_all()
         ex.shutdown()
