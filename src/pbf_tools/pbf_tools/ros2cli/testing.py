@@ -11,7 +11,10 @@ import zlib
 
 
 def domain_id_for(name: str) -> int:
-    """Return a ROS_DOMAIN_ID in 20..219 derived from the pid and a test name.
+    """Return a ROS_DOMAIN_ID in 20..109 derived from the pid and a test name.
+
+    The range stays clear of :data:`pbf_tools.procs.DOMAIN_RANGE` (110..199), which runs and
+    other tests lock.
 
     Parameters
     ----------
@@ -23,7 +26,7 @@ def domain_id_for(name: str) -> int:
     int
         A domain id that concurrent runs (different pids) and tests do not share.
     """
-    return 20 + zlib.crc32(f'{os.getpid()}:{name}'.encode()) % 200
+    return 20 + zlib.crc32(f'{os.getpid()}:{name}'.encode()) % 90
 
 
 def ros2_env(domain_id: int) -> Dict[str, str]:
