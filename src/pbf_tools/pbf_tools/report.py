@@ -187,7 +187,7 @@ def _regional_figure(runs: List[_Run], prefix: str, ylabel: str, title: str,
                      level: Optional[float], level_label: str, band: bool,
                      path: Path) -> Path:
     """Region means of ``prefix`` ('y' or 'u') against layer; compared run dashed."""
-    fig = Figure(figsize=(7.0, 4.2), dpi=_DPI)
+    fig = Figure(figsize=(9.0, 4.2), dpi=_DPI)
     ax = fig.subplots()
     main = runs[-1]
     for run in runs:
@@ -211,7 +211,8 @@ def _regional_figure(runs: List[_Run], prefix: str, ylabel: str, title: str,
     ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, ncol=2)
+    # Beside the axes, not over the curves (they fill the plot where control acts).
+    ax.legend(fontsize=7, loc='upper left', bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     fig.tight_layout()
     fig.savefig(path)
     return path
