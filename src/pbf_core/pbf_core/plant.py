@@ -113,6 +113,7 @@ __all__ = [
 
 MASK_KINDS = ('point', 'distributed', 'gaussian')
 Z_CELLS = ('graded', 'uniform')
+DTYPES = ('float32', 'float64')
 GRADING_RATIO = 1.6
 
 
@@ -193,6 +194,13 @@ class PlantConfig:
         Cells of the window in z, as numbers of layers, top cell first, summing to
         ``window_layers``: ``'uniform'`` is one layer per cell; ``'graded'`` (default) is
         :func:`graded_cells` (one 40-um top layer, then cells growing ~1.6x to the bottom).
+    dtype : {'float32', 'float64'}
+        Precision of the thermal state in the layer loop. ``'float32'`` (default): the
+        core model's single-precision sub-steps (:meth:`ThermalModel.step_sparse` on float32
+        states, ~1e-7 relative rounding per sub-step, ~1e-5 over a layer: far below the
+        mesh's own error; about twice as fast). ``'float64'``: the exact arithmetic of
+        :meth:`ThermalModel.step` (the tests that compare with the core model to 1e-9).
+        Results (``state``, ``background``, ...) are float64 either way.
     """
 
     mesh_size: float = 0.2
@@ -209,8 +217,11 @@ class PlantConfig:
     recoat_time: Optional[float] = None
     render: RenderConfig = field(default_factory=RenderConfig)
     z_cells: Union[str, Tuple[int, ...]] = 'graded'
+    dtype: str = 'float32'
 
     def __post_init__(self) -> None:
+        if self.dtype not in DTYPES:
+            raise ValueError(f'dtype must be one of {DTYPES}, got {self.dtype!r}')
         if not self.mesh_size > 0:
             raise ValueError(f'mesh_size must be > 0 mm, got {self.mesh_size!r}')
         if int(self.window_layers) != self.window_layers or self.window_layers < 1:
@@ -626,9 +637,10 @@ def simulate_layer(job: jobfile.ScanJob, state: PlantState,
                              (model.element_of(p) for p in inp.positions[1:])])
     t_th = 0.0
     t_rd = 0.0
-    x_bg = np.array(state.x, dtype=float)
-    x_trk = np.zeros(n)
-    work = np.empty((2, n))
+    dtype = np.dtype(config.dtype)
+    x_bg = np.array(state.x, dtype=dtype)
+    x_trk = np.zeros(n, dtype=dtype)
+    work = np.empty((2, n), dtype=dtype)
     cur = -1
     power = inp.power
     for k in range(n_t):
@@ -651,12 +663,12 @@ def simulate_layer(job: jobfile.ScanJob, state: PlantState,
         g = (float(xs @ gxw[k]), float(xs @ gyw[k]))
         bg[k] = b
         grad[k] = g
-        spot[k] = x_bg[spot_idx[k]] + x_trk[spot_idx[k]]
+        spot[k] = float(x_bg[spot_idx[k]]) + float(x_trk[spot_idx[k]])
         t1 = time.perf_counter()
         frames[k] = ren.render(u, inp.velocity, inp.direction[k + 1], b, g, rng=rng)
         t_rd += time.perf_counter() - t1
         t_th += t1 - t0
-    x = x_bg + x_trk
+    x = x_bg.astype(float) + x_trk
     return LayerResult(state.layer, frames, inp.positions, inp.power, bg, grad, spot, x,
                        inp.scan_time, t_th, t_rd, time.perf_counter() - t_wall)
 

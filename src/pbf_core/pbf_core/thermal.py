@@ -34,6 +34,11 @@ cells of 1, 2, 3, 5, 8 layers has its slowest mode within 1.1 % and its top temp
 
 :meth:`ThermalModel.step_sparse` is :meth:`ThermalModel.step` without the input checks, for
 a mask given by its non-zero entries, into caller-owned scratch (no allocation per sub-step).
+A float32 state (and ``work``) runs the same sub-steps in single precision on the sub-step
+matrix stored by diagonals (the 7-point stencil's offsets ``0, +-1, +-N1, +-N1 N2``; no
+index gathers, half the bytes): about twice as fast as the float64 CSR product, ~1e-7
+relative rounding per sub-step (tested against :meth:`ThermalModel.step` to 1e-5). Float64
+states take the CSR path, the exact arithmetic of :meth:`ThermalModel.step`.
 
 Materials and powder
 --------------------
@@ -90,8 +95,10 @@ from scipy.special import erf
 
 try:                                    # y += A x into a given y (no allocation)
     from scipy.sparse._sparsetools import csr_matvec as _csr_matvec
+    from scipy.sparse._sparsetools import dia_matvec as _dia_matvec
 except ImportError:                     # pragma: no cover - other scipy layouts
     _csr_matvec = None
+    _dia_matvec = None
 
 __all__ = [
     'BOTTOM_CONDITIONS',
@@ -601,7 +608,8 @@ class ThermalModel:
         Parameters
         ----------
         x : numpy.ndarray
-            ``(num_states,)`` float64 state (not modified).
+            ``(num_states,)`` float64 state (not modified), or float32 for the single-
+            precision path (see the module docstring; ``work`` then float32 too).
         cols : numpy.ndarray of int, optional
             Top-layer elements (``0 .. N1 N2 - 1``) where the mask is non-zero, distinct.
         weights : numpy.ndarray, optional
@@ -609,14 +617,21 @@ class ThermalModel:
         u : float
             Laser power [W].
         work : numpy.ndarray, optional
-            ``(2, num_states)`` float64 scratch; the result is one of its rows (a view, so
-            copy it before the next call with the same ``work``).
+            ``(2, num_states)`` scratch of ``x``'s dtype; the result is one of its rows (a
+            view, so copy it before the next call with the same ``work``).
 
         Returns
         -------
         numpy.ndarray
             The state one sample later.
         """
+        if self._S is not None and x.dtype == np.float32:
+            src = None
+            if cols is not None and len(cols) and u != 0.0:
+                src = ((self.substep * float(u)) * (self._src_scale[cols] * weights)).astype(
+                    np.float32)
+            return self._run_dia(self._dia(None), self.substeps, x, self.top_indices[cols]
+                                 if src is not None else None, src, work)
         if self._S is None:
             h = None
             if cols is not None and len(cols):
@@ -655,24 +670,16 @@ class ThermalModel:
         """
         duration = float(duration)
         if not duration > 0:
-            return np.array(x, dtype=float)
+            return np.array(x, dtype=np.float32 if x.dtype == np.float32 else float)
+        if self._S is not None and x.dtype == np.float32:
+            n = max(1, int(math.ceil(duration / self.max_substep * (1 - 1e-12))))
+            return self._run_dia(self._dia((n, round(duration, 12))), n, x, None, None, work)
         if self._S is None:
             m = ThermalModel(self.shape, self.spacing, duration, self.material, self.solid,
                              self.powder, self.powder_mode, self.bottom, 'implicit', 1,
                              self.absorptivity, self.origin, self.thickness)
             return m.step(x)
-        n = max(1, int(math.ceil(duration / self.max_substep * (1 - 1e-12))))
-        key = (n, round(duration, 12))
-        cache = self.__dict__.setdefault('_cool_cache', {})
-        a = cache.get(key)
-        if a is None:
-            if len(cache) > 64:
-                cache.clear()
-            h = duration / n
-            a = sp.csr_matrix(sp.diags(self._act.astype(float))
-                              + sp.diags(h * self.inv_capacity) @ self.G)
-            a.eliminate_zeros()
-            cache[key] = a
+        n, _, a = self._cool_matrix(duration)
         m = self.num_states
         if work is None:
             work = np.empty((2, m))
@@ -685,6 +692,91 @@ class ThermalModel:
                 y[:] = a @ x
             x = y
         return x
+
+    def _cool_matrix(self, duration: float):
+        """Sub-step count, cache key and sub-step matrix of a laser-off ``duration``."""
+        n = max(1, int(math.ceil(duration / self.max_substep * (1 - 1e-12))))
+        key = (n, round(duration, 12))
+        cache = self.__dict__.setdefault('_cool_cache', {})
+        a = cache.get(key)
+        if a is None:
+            if len(cache) > 64:
+                cache.clear()
+            h = duration / n
+            a = sp.csr_matrix(sp.diags(self._act.astype(float))
+                              + sp.diags(h * self.inv_capacity) @ self.G)
+            a.eliminate_zeros()
+            cache[key] = a
+        return n, key, a
+
+    # float32 states run with an offset: the stored vector is z = x + c (c = 1 K), stepped as
+    # z' = S z + c (1 - S 1) (exactly S x + c by linearity), so that no entry approaches the
+    # float32 subnormal range (a state diffusing from 0 has entries down to 1e-40, which the
+    # FPU handles ~40x slower); the absolute rounding is ~1e-7 K.
+    _F32_OFFSET = 1.0
+
+    def _dia(self, key):
+        """float32 diagonal storage of the sub-step (``key`` None) or a cooling matrix.
+
+        ``key`` is ``(n, duration)`` of a laser-off interval of ``n`` sub-steps. The
+        sub-step matrix ``diag(active) + h C^-1 G`` is linear in ``h``: it is made from the
+        stored diagonals of ``C^-1 G`` (no assembly per duration). Returns the matrix and its
+        offset correction ``c (1 - S 1)``.
+        """
+        cache = self.__dict__.setdefault('_dia_cache', {})
+        d = cache.get(key)
+        if d is None:
+            if len(cache) > 64:
+                cache.clear()
+            gen = self.__dict__.get('_dia_gen')
+            if gen is None:
+                m = sp.dia_matrix(sp.csr_matrix(sp.diags(self.inv_capacity) @ self.G))
+                offs = m.offsets.astype(np.int32)
+                data = np.zeros((len(offs), self.num_states))    # column j: entry (j - k, j)
+                data[:, :m.data.shape[1]] = m.data
+                if 0 not in offs:                   # pragma: no cover - no faces at all
+                    offs = np.append(offs, np.int32(0))
+                    data = np.vstack([data, np.zeros(data.shape[1])])
+                gen = (offs, data, int(np.flatnonzero(offs == 0)[0]),
+                       np.asarray(m @ np.ones(self.num_states)))
+                self._dia_gen = gen
+            offs, data, k0, rowsum = gen
+            h = self.substep if key is None else key[1] / key[0]
+            n = self.num_states
+            act = self._act.astype(float)
+            diags = h * data
+            diags[k0, :n] += act
+            dia = sp.dia_matrix((diags.astype(np.float32), offs), shape=(n, n))
+            c = self._F32_OFFSET
+            corr = (c * (1.0 - act) - (c * h) * rowsum).astype(np.float32)
+            d = (dia, corr)
+            cache[key] = d
+        return d
+
+    def _run_dia(self, d, count: int, x: np.ndarray, at, src, work) -> np.ndarray:
+        """``count`` float32 sub-steps ``y = D x (+ src at at)`` into ``work`` (offset z)."""
+        dia, corr = d
+        n = dia.shape[0]
+        if work is None:
+            work = np.empty((2, n), dtype=np.float32)
+        c = np.float32(self._F32_OFFSET)
+        data, offsets = dia.data, dia.offsets
+        nd, length = data.shape
+        z = work[1]
+        np.add(x, c, out=z)                         # x may be work[1] itself
+        for s in range(count):
+            y = work[s % 2]
+            if _dia_matvec is not None:
+                np.copyto(y, corr)
+                _dia_matvec(n, n, nd, length, offsets, data, z, y)
+            else:                                   # pragma: no cover
+                np.add(dia @ z, corr, out=y)
+            if src is not None:
+                y[at] += src
+            z = y
+        z -= c
+        np.maximum(z, 0.0, out=z)                   # rounding below 0 (~1e-7 K)
+        return z
 
     def energy(self, x: np.ndarray) -> Union[float, np.ndarray]:
         """Thermal energy ``sum_e C_e x_e`` [J] above ambient."""

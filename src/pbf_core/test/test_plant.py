@@ -1,5 +1,6 @@
 """Tests of the simulated plant (pbf_core.plant)."""
 
+from dataclasses import replace
 import math
 
 import numpy as np
@@ -12,7 +13,8 @@ from shapely.geometry import box
 # coarse but physical: 0.2 mm elements, 12 layers (0.48 mm) deep
 COARSE = plant.PlantConfig(mesh_size=0.2, window_layers=12)
 QUIET = plant.PlantConfig(mesh_size=0.2, window_layers=12,
-                          render=rd.RenderConfig(noise=rd.NoiseModel.off()))
+                          render=rd.RenderConfig(noise=rd.NoiseModel.off()),
+                          dtype='float64')      # compared with the core model to 1e-9
 
 
 def _block(width=4.0, height=3.0):
@@ -87,7 +89,7 @@ def test_single_track_state_is_the_core_model():
 
 def test_background_is_the_model_field_of_earlier_tracks():
     cfg = plant.PlantConfig(mesh_size=0.2, window_layers=12, mask_subsamples=1,
-                            jump_cooling=False)
+                            jump_cooling=False, dtype='float64')
     part = _block()
     job = _job(TWO_TRACKS)
     state = plant.new_build(part, cfg)
@@ -215,3 +217,21 @@ def test_invalid_config():
         plant.PlantConfig(mask_kind='line')
     with pytest.raises(ValueError, match='window_layers'):
         plant.PlantConfig(window_layers=0)
+
+
+def test_float32_state_is_the_float64_one():
+    # the default single-precision loop against the exact (float64) arithmetic
+    part = _block()
+    job = _job(TWO_TRACKS)
+    runs = []
+    for dtype in ('float32', 'float64'):
+        cfg = replace(QUIET, dtype=dtype)
+        runs.append(plant.simulate_layer(job, plant.new_build(part, cfg), cfg))
+    scale = np.abs(runs[1].state).max()
+    assert runs[0].state.dtype == np.float64
+    np.testing.assert_allclose(runs[0].state, runs[1].state, rtol=0, atol=1e-5 * scale)
+    np.testing.assert_allclose(runs[0].background, runs[1].background, rtol=0,
+                               atol=1e-5 * scale)
+    assert np.mean(runs[0].frames != runs[1].frames) < 1e-3
+    with pytest.raises(ValueError, match='dtype'):
+        plant.PlantConfig(dtype='float16')

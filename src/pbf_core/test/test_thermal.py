@@ -360,6 +360,46 @@ def test_step_sparse_is_step(scheme, thickness):
     np.testing.assert_array_equal(x, x0)       # the input is not modified
 
 
+@pytest.mark.parametrize('thickness', [None, GRADED])
+def test_step_sparse_float32_is_step(thickness):
+    # single precision on the diagonal storage: the same model to float32 rounding, removed
+    # (excluded powder) elements stay 0 and the state stays >= 0
+    mask = np.ones((5, 4, 5), dtype=bool)
+    mask[:2, :, 3:] = False
+    m = ThermalModel((5, 4, 5), (0.2, 0.2, 0.04), DT, thickness=thickness, mask=mask,
+                     powder_mode='excluded')
+    rng = np.random.default_rng(5)
+    x = rng.random(m.num_states) * m.active.ravel(order='F')
+    cols = np.array([3, 7, 8])
+    w = np.array([0.25, 0.5, 0.25])
+    h = np.zeros(m.num_inputs)
+    h[cols] = w
+    work = np.empty((2, m.num_states), dtype=np.float32)
+    x32 = x.astype(np.float32)
+    ref = m.step(x, h, 180.0)
+    y = m.step_sparse(x32, cols, w, 180.0, work)
+    assert y.dtype == np.float32
+    np.testing.assert_allclose(y, ref, rtol=0, atol=1e-5 * np.abs(ref).max())
+    assert np.all(y[~m.active.ravel(order='F')] == 0.0) and y.min() >= 0.0
+    np.testing.assert_array_equal(x32, x.astype(np.float32))      # input not modified
+    for tau in (5.6e-5, 7e-4):
+        ref = m.cool(x, tau)
+        np.testing.assert_allclose(m.cool(x32, tau, work), ref, rtol=0,
+                                   atol=1e-5 * np.abs(ref).max())
+    # from ambient with one deposit: no subnormal entries, and over many steps the same
+    # (float32 rounding is absolute, ~1e-7 K per sub-step: compared with the peak rise)
+    x, x32 = np.zeros(m.num_states), np.zeros(m.num_states, dtype=np.float32)
+    peak = 0.0
+    for k in range(200):
+        u = 250.0 if k < 20 else 0.0
+        x = m.step(x, h, u)
+        x32[:] = m.step_sparse(x32, cols, w, u, work)
+        peak = max(peak, x.max())
+        np.testing.assert_allclose(x32, x, rtol=0, atol=1e-5 * peak)
+    tiny = (x32 != 0) & (np.abs(x32) < np.finfo(np.float32).tiny)
+    assert not tiny.any()
+
+
 def test_bad_thickness():
     for bad in ((0.04, 0.04), (0.04, -1.0, 0.04), (0.04, math.nan, 0.04), 'abc'):
         with pytest.raises(ValueError, match='thickness'):
