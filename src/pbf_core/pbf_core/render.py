@@ -396,6 +396,11 @@ def _source_kernel(pool: MeltPoolSource, velocity: float, u: np.ndarray,
     return out
 
 
+_SHARED_LUTS: Dict[CameraModel, tuple] = {}
+_SHARED_BANKS: Dict[tuple, np.ndarray] = {}
+_SHARED_KERNELS: Dict[tuple, Dict[tuple, np.ndarray]] = {}
+
+
 class FrameRenderer:
     """Render coaxial melt-pool frames (precomputed grids, vectorised).
 
@@ -408,7 +413,10 @@ class FrameRenderer:
     -----
     The mean signal is a lookup table in temperature (linear interpolation on a
     0.25 K grid over the range where the signal is between 1e-3 DN and the full
-    well; error < 1e-4 DN). Source kernels are cached per (velocity, direction).
+    well; error < 1e-4 DN). Source kernels are cached per (velocity, direction). The
+    table, the noise bank and the kernel cache are shared (read only) by all renderers of
+    the same camera / source settings in the process, so a new renderer per layer costs
+    nothing after the first.
     """
 
     _LUT_STEP = 0.25
@@ -427,14 +435,24 @@ class FrameRenderer:
         rg = self.config.gradient_radius
         self._fx = np.clip(self._fx, -rg, rg).astype(np.float32)
         self._fy = np.clip(self._fy, -rg, rg).astype(np.float32)
-        self._kernels: Dict[Tuple[float, float], np.ndarray] = {}
+        # tables shared by every renderer of the same settings (read only; ~0.2 s to build:
+        # the band-signal table, the noise bank, the kernels seen so far)
+        kkey = (self.config.pool, cam, m, self.config.supersample)
+        self._kernels: Dict[Tuple[float, float], np.ndarray] = _SHARED_KERNELS.setdefault(
+            kkey, {})
         self._build_lut()
         self._buf = np.empty(self.shape, dtype=np.float32)
         self._bank: Optional[np.ndarray] = None
         if self.config.noise.enabled:
-            bank_rng = np.random.default_rng(self.config.noise.bank_seed)
-            self._bank = bank_rng.standard_normal(
-                self.config.noise.bank_size + ny * nx, dtype=np.float32)
+            nz = self.config.noise
+            bkey = (nz.bank_seed, nz.bank_size + ny * nx)
+            bank = _SHARED_BANKS.get(bkey)
+            if bank is None:
+                bank_rng = np.random.default_rng(nz.bank_seed)
+                bank = bank_rng.standard_normal(nz.bank_size + ny * nx, dtype=np.float32)
+                bank.flags.writeable = False
+                _SHARED_BANKS[bkey] = bank
+            self._bank = bank
 
     # ------------------------------------------------------------------ tables
     def _build_lut(self) -> None:
@@ -446,6 +464,12 @@ class FrameRenderer:
         def electrons(t_rise: np.ndarray) -> np.ndarray:
             return e_per_l * band_radiance(cam.ambient + t_rise, cam.band, cam.emissivity)
 
+        self._electrons = electrons
+        shared = _SHARED_LUTS.get(cam)
+        if shared is not None:
+            (self._t_lo, self._lut_e, self._lut_n, self._lut_dn, self._lut_slope,
+             self.saturation_rise) = shared
+            return
         # range: from 1e-3 DN of signal to the full well
         lo, hi = 0.0, 1.0e5
         t_lo = self._invert(electrons, 1e-3 / g, lo, hi)
@@ -458,18 +482,24 @@ class FrameRenderer:
         self._lut_n = n
         self._lut_dn = (cam.black_level + g * sig).astype(np.float32)
         self._lut_slope = np.append(np.diff(self._lut_dn), np.float32(0.0)).astype(np.float32)
-        self._electrons = electrons
         self.saturation_rise = float(t_hi)
         """Temperature rise [K] at which a pixel reaches the full well."""
+        for a in (self._lut_e, self._lut_dn, self._lut_slope):
+            a.flags.writeable = False
+        _SHARED_LUTS[cam] = (self._t_lo, self._lut_e, self._lut_n, self._lut_dn,
+                             self._lut_slope, self.saturation_rise)
 
     @staticmethod
     def _invert(func, target: float, lo: float, hi: float) -> float:
         for _ in range(200):
             mid = 0.5 * (lo + hi)
+            before = (lo, hi)
             if func(np.array(mid)) < target:
                 lo = mid
             else:
                 hi = mid
+            if (lo, hi) == before:      # a fixed point: the remaining passes change nothing
+                break
         return 0.5 * (lo + hi)
 
     def threshold_rise(self, threshold: Optional[float] = None) -> float:
@@ -527,6 +557,7 @@ class FrameRenderer:
         g = _source_kernel(self.config.pool, max(velocity, 1e-9), u, w)
         g = g.reshape(ny + 2 * m, s, nx + 2 * m, s).mean(axis=(1, 3))
         ker = (self.config.pool.absorptivity * g).astype(np.float32)
+        ker.flags.writeable = False
         if len(self._kernels) > 4096:
             self._kernels.clear()
         self._kernels[key] = ker
