@@ -631,6 +631,25 @@ class FrameRenderer:
         out += self._lut_slope[i] * u
         return out
 
+    def _signal_into(self, temperature: np.ndarray) -> np.ndarray:
+        """:meth:`mean_signal` (the same float32 operations) into the renderer's buffers."""
+        bufs = self.__dict__.get('_sig_bufs')
+        if bufs is None:
+            bufs = (np.empty(self.shape, np.float32), np.empty(self.shape, np.int32),
+                    np.empty(self.shape, np.float32), np.empty(self.shape, np.float32))
+            self._sig_bufs = bufs
+        u, i, out, tmp = bufs
+        np.subtract(temperature, np.float32(self._t_lo), out=u)
+        u *= np.float32(1.0 / self._LUT_STEP)
+        np.clip(u, 0.0, self._lut_n - 1, out=u)
+        np.copyto(i, u, casting='unsafe')
+        u -= i
+        np.take(self._lut_dn, i, out=out)
+        np.take(self._lut_slope, i, out=tmp)
+        tmp *= u
+        out += tmp
+        return out
+
     def render(self, power: float, velocity: float, direction: float,
                background: Union[float, np.ndarray] = 0.0,
                gradient: Tuple[float, float] = (0.0, 0.0),
@@ -661,7 +680,7 @@ class FrameRenderer:
         if not nz.enabled:
             t = self._buf
             self._temperature(t, power, velocity, direction, background, gradient, (0, 0))
-            sig = self.mean_signal(t)
+            sig = self._signal_into(t)
             np.clip(sig, 0.0, 255.0, out=sig)
             sig += np.float32(0.5)
             return sig.astype(np.uint8)
@@ -679,7 +698,7 @@ class FrameRenderer:
                  int(min(m, max(-m, round(nz.position_jitter * jit[2])))))
         t = self._buf
         self._temperature(t, p, velocity, direction, background, gradient, shift, off)
-        sig = self.mean_signal(t)
+        sig = self._signal_into(t)
         cam = self.config.camera
         g = np.float32(cam.dn_per_electron)
         start = int(rng.integers(0, nz.bank_size))
@@ -688,7 +707,8 @@ class FrameRenderer:
         if rng.random() < nz.spatter_rate:
             self._add_spatter(sig, rng)
         # variance in DN^2: shot g * (DN - black) + (g * read)^2
-        var = sig - np.float32(cam.black_level)
+        var = self._sig_bufs[3]             # free again once the signal is made
+        np.subtract(sig, np.float32(cam.black_level), out=var)
         np.maximum(var, 0.0, out=var)
         if nz.shot_noise:
             var *= g
