@@ -15,7 +15,8 @@ Lines per part (``<part>`` = ``prism`` or ``ellipsoid``):
   time of the layer (marks + jumps); ``ratio`` = baseline / value = the real-time factor
   (>= 1: faster than the machine).
 * ``plant_<part>_thermal_ms_per_frame``: thermal cost per camera frame (two core-model
-  steps: background and current track, :meth:`ThermalModel.step_sparse`); baseline = one
+  steps: background and current track, :meth:`ThermalModel.step_sparse`, float32 at the
+  default ``PlantConfig.dtype``); baseline = one
   checked :meth:`ThermalModel.step` of the same window (the paper's single-state model);
   ``ratio`` = baseline / value.
 * ``plant_<part>_render_us_per_frame``: rendering cost per frame in the run.

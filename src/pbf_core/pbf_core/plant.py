@@ -78,15 +78,22 @@ Calibration, gain, hot regions (defaults; measured, see ``test_plant.py``)
   physics and the issue's acceptance: shorter tracks give the previous track less time to
   cool.
 
-Cost (``bench/bench_plant.py`` and the demo's plant log, this 2-core machine): about
-0.55 ms of thermal step per frame at the defaults (two steps of explicit sub-steps over
-53 x 53 x 7 elements, no allocation, :meth:`pbf_core.thermal.ThermalModel.step_sparse`; the
-single-top-cell window takes ~0.3 ms, the uniform 25-layer window 3.6 ms), 0.1-0.2 ms of
-rendering: a real-time factor of ~0.9 on the prism in the demo (~1.5 with the single top
-cell, ~0.13 uniform; all lower when the machine is loaded). What limits it: the two model
-steps per frame (the two-part state; each step is two sparse products of ~130 k non-zeros), the
-renderer (a third to a half of the time) and per-layer set-up (~0.15 s: the sampling, two
-masks, the model's assembly).
+Cost (``bench/bench_plant.py`` and direct timing of :func:`simulate_layer`, this 2-core
+machine, unloaded): about 0.3 ms of thermal step per frame at the defaults (two steps of
+four explicit sub-steps over 53 x 53 x 7 elements, float32 on the sub-step matrix stored by
+diagonals, no allocation: :meth:`pbf_core.thermal.ThermalModel.step_sparse`; 0.55-0.7 ms in
+float64, ``dtype='float64'``), 0.1-0.2 ms of rendering (~0.07 ms alone; more in the loop:
+each new scan direction and sub-pixel cell costs one ~1 ms kernel, and presumably the
+thermal step's arrays evict the renderer's from the caches) and ~15 ms of per-layer set-up
+(sampling, masks, the model's assembly): a real-time factor of
+~1.0-1.1 on prism layer 0 (1255 frames, 0.633 s scan; 0.57-0.69 s wall) and ~1.15-1.2 on the
+half ellipsoid's largest layer (1884 frames, 0.949 s; ~0.8 s), against ~0.5 for both before
+(0.7 ms thermal, 0.15-0.2 ms render, 0.15 s set-up); lower when the machine is loaded. The
+first renderer of a process builds its band-signal table (~0.05 s), later ones share it
+(:class:`pbf_core.render.FrameRenderer`). What limits it: the two model steps per frame (the
+two-part state; each sub-step is a 7-diagonal product over ~20 k elements, ~30 us in
+float32), the renderer (a third of the time) and the Python per frame. The uniform 25-layer
+window takes ~1.6 ms per frame (float32).
 
 Units: mm, s, W, K (rise over ambient).
 """
