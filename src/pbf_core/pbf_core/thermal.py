@@ -118,6 +118,8 @@ __all__ = [
     'vectorize',
 ]
 
+_F32_ONE = np.float32(1.0)
+_F32_ZERO = np.float32(0.0)
 SCHEMES = ('explicit', 'implicit')
 POWDER_MODES = ('material', 'excluded')
 BOTTOM_CONDITIONS = ('substrate', 'adiabatic')
@@ -759,7 +761,7 @@ class ThermalModel:
         n = dia.shape[0]
         if work is None:
             work = np.empty((2, n), dtype=np.float32)
-        c = np.float32(self._F32_OFFSET)
+        c = _F32_ONE * self._F32_OFFSET
         data, offsets = dia.data, dia.offsets
         nd, length = data.shape
         z = work[1]
@@ -775,7 +777,7 @@ class ThermalModel:
                 y[at] += src
             z = y
         z -= c
-        np.maximum(z, 0.0, out=z)                   # rounding below 0 (~1e-7 K)
+        np.maximum(z, _F32_ZERO, out=z)             # rounding below 0 (~1e-7 K)
         return z
 
     def energy(self, x: np.ndarray) -> Union[float, np.ndarray]:
