@@ -69,6 +69,9 @@ PARAMS = (
           1e-6, 10000.0),
     Param('power_resolution', 0.1, 'power quantisation of the job file [W]', 1e-3, 10.0,
           read_only=True),
+    Param('wait_for_subscribers', 0, 'LayerJob subscribers (plant, voxelizer, recorder ...) to '
+          'wait for before the first job goes out', 0, 100),
+    Param('wait_timeout', 30.0, 'longest wait for those subscribers [s]', 0.0, 3600.0),
     Param('table_timeout', 30.0, 'seconds after a LayerDone to wait for the next table before '
           'writing the job with the last good powers (0 = wait forever)', 0.0, 86400.0),
     Param('job_dir', 'jobs', 'folder of the written job files', read_only=True),
@@ -109,6 +112,23 @@ class ScannerBridge(Node):
             f'{self.part.name}: layers {v["first_layer"]}..{self.end_layer - 1}, grid '
             f'{self.grid.nx} x {self.grid.ny} voxels of {self.grid.voxel_size} mm, jobs in '
             f'{self.job_dir}')
+        # The first job waits (bounded, without blocking the executor) for its listeners: a
+        # recorder sees a new publisher only after discovery, and the job topic keeps one
+        # message, so a fast loop could otherwise replace job 0 before it is recorded.
+        self._start_deadline = self.get_clock().now().nanoseconds + int(v['wait_timeout'] * 1e9)
+        self._start_timer = self.create_timer(0.05, self.start)
+
+    def start(self) -> None:
+        """Write the first job once enough subscribers listen (or the wait timed out)."""
+        need = self.values['wait_for_subscribers']
+        have = self.pub.get_subscription_count()
+        if have < need and self.get_clock().now().nanoseconds < self._start_deadline:
+            return
+        self._start_timer.cancel()
+        self.destroy_timer(self._start_timer)
+        if have < need:
+            self.get_logger().warning(f'only {have} of {need} job subscribers after the wait; '
+                                      'starting anyway')
         self.write_next('first layer: nominal power')
 
     # ------------------------------------------------------------------ tables

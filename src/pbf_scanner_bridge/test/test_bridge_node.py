@@ -270,3 +270,21 @@ def test_crash_while_writing_keeps_old_file(ros, tmp_path, monkeypatch, where):
     job, data = read_back(ros.job(1))
     assert data != old and np.all(mark_powers(job) == 270.0)
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(before + ['scan_1.rtc5'])
+
+
+def test_first_job_waits_for_its_subscribers(ros, tmp_path):
+    bridge, log = start_bridge(ros, tmp_path, wait_for_subscribers=2, wait_timeout=60.0)
+    # One subscriber (the peer) is not enough: nothing is written or published meanwhile.
+    assert not ros.spin_until(lambda: bool(ros.jobs), timeout=1.5)
+    assert not (tmp_path / 'scan_0.xml').exists() and bridge.next_layer == 0
+    late = []
+    ros.peer.create_subscription(LayerJob, 'pbf/job', late.append, qos.LATCHED_SUB)
+    assert ros.job(0).layer == 0
+    assert ros.spin_until(lambda: bool(late))
+    assert (tmp_path / 'scan_0.xml').is_file() and not log.find('warning', 'starting anyway')
+
+
+def test_first_job_goes_out_after_the_wait_times_out(ros, tmp_path):
+    _, log = start_bridge(ros, tmp_path, wait_for_subscribers=5, wait_timeout=0.5)
+    assert ros.job(0).layer == 0
+    assert log.find('warning', 'only 1 of 5 job subscribers')

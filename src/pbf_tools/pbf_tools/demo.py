@@ -142,7 +142,8 @@ def node_parameters(params: Dict[str, Any], name: str, run_dir: Path) -> Dict[st
     elif name == 'voxelizer':
         values.update(output_dir=str(run_dir / 'layers'))
     elif name == 'scanner_bridge':
-        values.update(job_dir=str(run_dir / 'jobs'))
+        # Voxelizer, plant and recorder (which subscribes once it has seen the bridge).
+        values.update(job_dir=str(run_dir / 'jobs'), wait_for_subscribers=3)
     elif name == 'sim_plant':
         # The plant's min/max_power are the laser's range (what a machine refuses to run),
         # not the controller's limits of the common section.
@@ -264,30 +265,44 @@ def _fmt_time(seconds: float) -> str:
     return f'{seconds // 60}:{seconds % 60:02d}'
 
 
-def run_demo(params: Dict[str, Any], run_dir: Path, out=sys.stdout) -> int:
-    """Run the demo of ``params`` into ``run_dir``; return the exit code."""
-    run = params['run']
-    num_layers = int(run['layers'])
-    for sub in ('config', 'jobs', 'layers', 'silc_state', 'logs'):
-        (run_dir / sub).mkdir(parents=True, exist_ok=True)
-    bag_dir = run_dir / 'bag'
-    if bag_dir.exists():
-        raise DemoError(f'{bag_dir} exists already: choose a new --out directory')
-    (run_dir / 'params.yaml').write_text(yaml.safe_dump(params, sort_keys=False))
+def prepare_run_dir(run_dir: Path, params: Dict[str, Any], nodes, extra_dirs=()) -> list:
+    """Lay out a run directory and return each node's ``ros2 run`` command.
 
+    Creates ``config/``, ``layers/``, ``silc_state/``, ``logs/`` (and ``extra_dirs``), writes
+    ``params.yaml`` and ``config/<node>.yaml`` (the parameters each node declares), and
+    refuses a directory that already holds a ``bag/``.
+    """
+    for sub in ('config', 'layers', 'silc_state', 'logs') + tuple(extra_dirs):
+        (run_dir / sub).mkdir(parents=True, exist_ok=True)
+    if (run_dir / 'bag').exists():
+        raise DemoError(f'{run_dir / "bag"} exists already: choose a new --out directory')
+    (run_dir / 'params.yaml').write_text(yaml.safe_dump(params, sort_keys=False))
     commands = []
-    for name, pkg, exe, module in NODES:
-        values = node_parameters(params, name, run_dir)
+    for name, pkg, exe, module in nodes:
         cfg = run_dir / 'config' / f'{name}.yaml'
-        write_node_config(cfg, name, values, declared_names(module))
+        write_node_config(cfg, name, node_parameters(params, name, run_dir),
+                          declared_names(module))
         commands.append((name, ['ros2', 'run', pkg, exe, '--ros-args', '-r', f'__node:={name}',
                                 '--params-file', str(cfg)]))
+    return commands
 
+
+def start_environment(run_dir: Path):
+    """Lock a ROS domain of its own for a run; return it and the run's process group."""
     domain = allocate_domain()
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain.domain_id),
                ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', PYTHONUNBUFFERED='1')
     os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-    group = ProcessGroup(run_dir / 'logs', env)
+    return domain, ProcessGroup(run_dir / 'logs', env)
+
+
+def run_demo(params: Dict[str, Any], run_dir: Path, out=sys.stdout) -> int:
+    """Run the demo of ``params`` into ``run_dir``; return the exit code."""
+    run = params['run']
+    num_layers = int(run['layers'])
+    bag_dir = run_dir / 'bag'
+    commands = prepare_run_dir(run_dir, params, NODES, ('jobs',))
+    domain, group = start_environment(run_dir)
     interrupted = {'flag': False}
 
     def on_signal(signum, frame):

@@ -13,7 +13,6 @@ tables recorded in the original bag; the largest difference is printed and writt
 import argparse
 import json
 import math
-import os
 from pathlib import Path
 import signal
 import sys
@@ -21,11 +20,9 @@ import time
 from typing import Any, Dict, List
 
 import numpy as np
-import yaml
 
-from .demo import (build_params, check_alive, declared_names, DemoError, Monitor,
-                   node_parameters, wait_graph, write_node_config)
-from .procs import allocate_domain, ProcessGroup
+from .demo import (build_params, check_alive, DemoError, Monitor, prepare_run_dir,
+                   start_environment, wait_graph)
 
 INPUTS = ('/pbf/job', '/pbf/melt_pool', '/pbf/layer_done')
 OUTPUTS = ('/pbf/voxel_map', '/pbf/power_table')
@@ -97,23 +94,8 @@ def replay(bag_dir: Path, out_dir: Path, params: Dict[str, Any], tolerance: floa
            layer_timeout: float, out=sys.stdout) -> int:
     """Replay ``bag_dir`` into fresh nodes; return the exit code."""
     data = load_bag(bag_dir)
-    for sub in ('config', 'layers', 'silc_state', 'logs'):
-        (out_dir / sub).mkdir(parents=True, exist_ok=True)
-    if (out_dir / 'bag').exists():
-        raise DemoError(f'{out_dir / "bag"} exists already: choose a new --out directory')
-    (out_dir / 'params.yaml').write_text(yaml.safe_dump(params, sort_keys=False))
-    commands = []
-    for name, pkg, exe, module in REPLAY_NODES:
-        cfg = out_dir / 'config' / f'{name}.yaml'
-        write_node_config(cfg, name, node_parameters(params, name, out_dir),
-                          declared_names(module))
-        commands.append((name, ['ros2', 'run', pkg, exe, '--ros-args', '-r', f'__node:={name}',
-                                '--params-file', str(cfg)]))
-    domain = allocate_domain()
-    env = dict(os.environ, ROS_DOMAIN_ID=str(domain.domain_id),
-               ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', PYTHONUNBUFFERED='1')
-    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-    group = ProcessGroup(out_dir / 'logs', env)
+    commands = prepare_run_dir(out_dir, params, REPLAY_NODES)
+    domain, group = start_environment(out_dir)
     interrupted = {'flag': False}
     old = signal.signal(signal.SIGINT, lambda s, f: interrupted.update(flag=True))
     monitor = None
