@@ -111,6 +111,14 @@ def replay(bag_dir: Path, out_dir: Path, params: Dict[str, Any], tolerance: floa
             group.start(name, cmd)
         wait_graph(monitor, group, {'/pbf/voxel_map': 3, '/pbf/job': 1, '/pbf/melt_pool': 1,
                                     '/pbf/layer_done': 1}, 60.0, interrupted)
+        # The graph can list the voxelizer's subscriptions before DDS has matched them with
+        # these publishers; frames (volatile) sent before the match are lost. Wait for it.
+        deadline = time.monotonic() + 60.0
+        while any(p.get_subscription_count() < 1 for p in pubs.values()):
+            check_alive(group)
+            if interrupted['flag'] or time.monotonic() > deadline:
+                raise DemoError('the voxelizer did not match the replay publishers')
+            monitor.spin(0.05)
         for layer in data['order']:
             item = data['layers'][layer]
             job = item['job']
