@@ -29,8 +29,8 @@ import shapely
 from shapely.geometry import MultiPolygon, Polygon
 from shapely.geometry.polygon import orient
 
-__all__ = ['Part', 'prism', 'half_ellipsoid', 'stl_part', 'make_part', 'PART_PRESETS',
-           'DEFAULT_LAYER_THICKNESS']
+__all__ = ['Part', 'prism', 'half_ellipsoid', 'stl_part', 'make_part', 'part_spec_problem',
+           'PART_PRESETS', 'DEFAULT_LAYER_THICKNESS']
 
 DEFAULT_LAYER_THICKNESS = 0.04
 """Layer thickness [mm] used when none is given (the paper does not state it)."""
@@ -222,6 +222,19 @@ def stl_part(path: Union[str, os.PathLike], layer_thickness: float = DEFAULT_LAY
                 hatch_angle=hatch_angle, layer_rotation=layer_rotation,
                 footprint=(float(xmin), float(ymin), float(xmax), float(ymax)),
                 section_at=section_at)
+
+
+def part_spec_problem(spec: Union[str, os.PathLike]) -> Optional[str]:
+    """Return why ``spec`` names no part (None if it is a preset or an existing file).
+
+    The cheap check behind the ``part`` parameters and options: :func:`make_part` itself
+    also loads and slices the mesh.
+    """
+    name = os.fspath(spec)
+    if name in PART_PRESETS or os.path.isfile(name):
+        return None
+    return (f"part must be {', '.join(PART_PRESETS)} or an existing STL file, "
+            f'got {name!r}')
 
 
 def make_part(spec: Union[str, os.PathLike],

@@ -77,3 +77,13 @@ def test_stl_with_hole_gives_section_with_hole(tmp_path):
     assert sec.area == pytest.approx(math.pi * (9.0 - 1.0), rel=2e-3)
     assert len(sec.geoms) == 1 and len(sec.geoms[0].interiors) == 1
     assert not sec.contains(geometry.Polygon([(-0.5, -0.5), (0.5, -0.5), (0.5, 0.5)]))
+
+
+def test_part_spec_problem(tmp_path):
+    from pbf_core.geometry import part_spec_problem
+    stl = tmp_path / 'part.stl'
+    stl.write_text('solid x\nendsolid x\n')
+    assert part_spec_problem('prism') is None and part_spec_problem('half_ellipsoid') is None
+    assert part_spec_problem(stl) is None
+    problem = part_spec_problem(tmp_path / 'missing.stl')
+    assert 'prism, half_ellipsoid' in problem and 'missing.stl' in problem

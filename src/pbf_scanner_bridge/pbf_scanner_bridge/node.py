@@ -20,7 +20,7 @@ from typing import Optional
 
 import numpy as np
 from pbf_core import jobfile, rtc5
-from pbf_core.geometry import make_part
+from pbf_core.geometry import make_part, part_spec_problem
 from pbf_core.scanpath import part_grid, plan_layer, ScanParams
 from pbf_core.silc import grids_match
 from pbf_interfaces.msg import LayerDone, LayerJob, PowerTable
@@ -32,15 +32,9 @@ from rclpy.node import Node
 from . import qos
 
 
-def _part_check(value: str) -> Optional[str]:
-    if value in ('prism', 'half_ellipsoid') or Path(value).is_file():
-        return None
-    return f'part must be prism, half_ellipsoid or an existing STL file, got {value!r}'
-
-
 PARAMS = (
     Param('part', 'prism', 'part to build: prism, half_ellipsoid or an STL file path',
-          check=_part_check, read_only=True),
+          check=part_spec_problem, read_only=True),
     Param('num_layers', 30, 'layers to write (0 .. num_layers - 1); 0 = every layer of the part',
           0, 1000000, read_only=True),
     Param('first_layer', 0, 'first layer to write', 0, 1000000, read_only=True),

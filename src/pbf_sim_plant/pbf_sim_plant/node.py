@@ -18,7 +18,7 @@ from typing import Optional
 
 import numpy as np
 from pbf_core import jobfile, plant
-from pbf_core.geometry import make_part
+from pbf_core.geometry import make_part, part_spec_problem
 from pbf_core.render import FrameRenderer, NoiseModel
 from pbf_core.thermal import STEEL
 from pbf_interfaces.msg import LayerDone, LayerJob, MeltPoolFrame
@@ -32,12 +32,6 @@ from . import qos
 
 MATERIALS = {'steel': STEEL}
 _DEFAULT = plant.PlantConfig()
-
-
-def _part_check(value: str) -> Optional[str]:
-    if value in ('prism', 'half_ellipsoid') or Path(value).is_file():
-        return None
-    return f'part must be prism, half_ellipsoid or an existing STL file, got {value!r}'
 
 
 def _z_cells(value: str):
@@ -60,7 +54,7 @@ def _z_cells_check(value: str) -> Optional[str]:
 
 PARAMS = (
     Param('part', 'prism', 'part being built (its sections give the solid/powder mask): '
-          'prism, half_ellipsoid or an STL file', check=_part_check, read_only=True),
+          'prism, half_ellipsoid or an STL file', check=part_spec_problem, read_only=True),
     Param('layer_thickness', 0.04, 'layer thickness [mm]', 0.001, 1.0, read_only=True),
     Param('material', 'steel', 'solid material of the thermal model', choices=tuple(MATERIALS),
           read_only=True),

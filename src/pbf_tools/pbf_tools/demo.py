@@ -119,8 +119,10 @@ def build_params(args: argparse.Namespace) -> Dict[str, Any]:
         run['control_start'] = args.control_start
     if args.open_loop:
         run['open_loop'] = True
-    if key == 'stl' and not Path(part).is_file():
-        raise DemoError(f'--part must be prism, half_ellipsoid or an STL file, got {part!r}')
+    from pbf_core.geometry import part_spec_problem
+    problem = part_spec_problem(part)
+    if problem is not None:
+        raise DemoError(f'--{problem}')
     if not (isinstance(run['layers'], int) and run['layers'] >= 1):
         raise DemoError(f"--layers must be an integer >= 1, got {run['layers']!r}")
     if not (isinstance(run['control_start'], int) and run['control_start'] >= 0):
