@@ -83,8 +83,8 @@ PARAMS = (
           10000.0, read_only=True),
     Param('max_power', 400.0, "laser's highest power; jobs above it are refused [W]", 0.0,
           10000.0, read_only=True),
-    Param('wait_for_subscribers', 0, 'frame subscribers to wait for before running a job',
-          0, 100),
+    Param('wait_for_subscribers', 0, 'subscribers of both frames and LayerDone to wait for '
+          'before running a job', 0, 100),
     Param('wait_timeout', 30.0, 'longest wait for those subscribers [s]', 0.0, 3600.0),
 )
 
@@ -156,14 +156,24 @@ class SimPlant(Node):
         return job
 
     def wait_for_subscribers(self) -> None:
-        """Wait (bounded) until enough frame subscribers are matched."""
+        """Wait (bounded) until enough frame and LayerDone subscribers are matched.
+
+        Both: a LayerDone reader matched late misses a layer's LayerDone once the next one
+        has replaced it (depth 1); a bag of the fast test demo once lacked layer 0's.
+        """
         need = self.values['wait_for_subscribers']
         deadline = time.monotonic() + self.values['wait_timeout']
-        while self.frame_pub.get_subscription_count() < need:
+
+        def matched() -> int:
+            return min(self.frame_pub.get_subscription_count(),
+                       self.done_pub.get_subscription_count())
+
+        while matched() < need:
             if time.monotonic() > deadline:
                 self.get_logger().warning(
-                    f'only {self.frame_pub.get_subscription_count()} of {need} frame '
-                    'subscribers after the wait; running anyway')
+                    f'only {self.frame_pub.get_subscription_count()} frame and '
+                    f'{self.done_pub.get_subscription_count()} LayerDone subscribers of '
+                    f'{need} after the wait; running anyway')
                 return
             time.sleep(0.01)
 
