@@ -60,9 +60,9 @@ def ellipsoid(tmp_path_factory):
 
 SHORT_TRACK_GAP = (
     'known gap: on this plant the short-track region (the apex third of the prism) starts '
-    '+60 % over the reference at layer 9 (the paper: "well above 40 px") and, with gamma 0.2 '
-    'and the plant gain there (~0.6 px/W), settles within 10 % at layer 22-23, not 20; '
-    'strict, so it fails loudly once it passes')
+    '+38 % over the reference at layer 9 (the paper: "well above 40 px") and, with gamma 0.2 '
+    'and the plant gain there (~0.3-0.5 px/W, contraction ~0.9 per layer), is +12 % at layer '
+    '20 and within 10 % from layer 22; strict, so it fails loudly once it passes')
 
 
 @pytest.mark.parametrize('region', [

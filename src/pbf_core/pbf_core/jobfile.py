@@ -47,8 +47,9 @@ import numpy as np
 
 from .scanpath import KIND_CONTOUR, LayerPlan, mark_runs, sample_marks
 
-__all__ = ['SCHEMA_VERSION', 'POWER_RESOLUTION', 'LOOKUP_MODES', 'JUMP_STYLE', 'JobFileError',
-           'Problem', 'VelocityProfile', 'SegmentStyle', 'JobPath', 'JobSegments', 'ScanJob',
+__all__ = ['SCHEMA_VERSION', 'POWER_RESOLUTION', 'LOOKUP_MODES', 'JUMP_STYLE', 'DELAY_FIELDS',
+           'DEFAULT_DELAYS', 'JobFileError', 'Problem', 'VelocityProfile', 'SegmentStyle',
+           'JobPath', 'JobSegments', 'ScanJob',
            'JobSamples', 'build_job', 'render_job', 'save_job', 'write_job', 'read_job',
            'job_samples', 'job_summary', 'atomic_write']
 
@@ -102,9 +103,38 @@ class Problem:
         return f'{where}: <{self.element}> {self.message}'
 
 
+DELAY_FIELDS = ('laser_on_delay', 'laser_off_delay', 'jump_delay', 'mark_delay',
+                'polygon_delay')
+"""Delay fields of a :class:`VelocityProfile`, in the ALSAM element order."""
+_DELAY_TAGS = ('LaserOnDelay', 'LaserOffDelay', 'JumpDelay', 'MarkDelay', 'PolygonDelay')
+
+DEFAULT_DELAYS = {'laser_on_delay': 100.0, 'laser_off_delay': 100.0, 'jump_delay': 200.0,
+                  'mark_delay': 100.0, 'polygon_delay': 50.0}
+"""Scanner and laser delays [us] the project's jobs carry by default.
+
+Representative of a tuned galvanometer head of 20 mm aperture at these speeds (tracking error
+~0.1-0.2 ms): laser on and off delays equal (the laser marks each vector exactly), a mark
+delay of about the tracking error, a jump delay for the short hatch-to-hatch jumps of about
+twice it. They are not the paper's (it gives none). What they do in the plant: between two
+hatch tracks the laser is off for ``mark_delay + jump time + jump_delay`` (356 us for the
+prism's 0.11 mm jumps at 2000 mm/s), which lets the previous track's heat spread about a
+hatch spacing (``sqrt(4 alpha t)`` = 92 um) before the next track passes. With no delays
+(56 us) the new track runs into the previous one's still-hot end, a regime the plant's
+mesh-plus-moving-source split does not resolve: docs/design-notes.md, "Scanner delays".
+"""
+
+
 @dataclass(frozen=True)
 class VelocityProfile:
-    """A VelocityProfile (velocity [mm/s]; delays as written, machine units)."""
+    """A VelocityProfile: velocity [mm/s] and the scanner and laser delays [us].
+
+    The delays mean what they mean on a SCANLAB RTC board (the ALSAM schema gives them in
+    microseconds): the laser switches on ``laser_on_delay`` after a mark starts and off
+    ``laser_off_delay`` after it ends; ``mark_delay`` is waited after the last mark of a
+    polyline, ``jump_delay`` after a jump (laser off), ``polygon_delay`` between two chained
+    marks (laser on). ``JumpDelay`` is optional on reading (the 2020-03-23 files written by
+    some tools, the fixture among them, have none); it is always written.
+    """
 
     profile_id: str
     velocity: float
@@ -113,6 +143,7 @@ class VelocityProfile:
     laser_off_delay: float = 0.0
     mark_delay: float = 0.0
     polygon_delay: float = 0.0
+    jump_delay: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -167,7 +198,9 @@ class JobSegments:
     """All segments of a job flattened in execution order.
 
     ``power`` [W] is NaN for unknown styles, ``velocity`` [mm/s] NaN for unknown profiles;
-    ``jump`` marks zero-power segments; ``path`` is the index into ``ScanJob.paths``.
+    ``jump`` marks zero-power segments; ``path`` is the index into ``ScanJob.paths``;
+    ``delays`` [us], shape ``(n, 5)``, the columns of :data:`DELAY_FIELDS` of each segment's
+    velocity profile (NaN for unknown profiles; None: all zero).
     """
 
     starts: np.ndarray
@@ -177,6 +210,15 @@ class JobSegments:
     jump: np.ndarray
     path: np.ndarray
     styles: List[str]
+    delays: Optional[np.ndarray] = None
+
+    def delay(self, name: str) -> np.ndarray:
+        """One column of ``delays`` [us] by its :data:`DELAY_FIELDS` name."""
+        if name not in DELAY_FIELDS:
+            raise ValueError(f'unknown delay {name!r}; valid: {", ".join(DELAY_FIELDS)}')
+        if self.delays is None:
+            return np.zeros(len(self.starts))
+        return self.delays[:, DELAY_FIELDS.index(name)]
 
     @property
     def lengths(self) -> np.ndarray:
@@ -214,13 +256,19 @@ class ScanJob:
                                np.zeros(0, np.int64), [])
         power_of = {k: s.power for k, s in self.segment_styles.items()}
         vel_of = {}
+        delay_of = {}
+        unknown = (math.nan,) * len(DELAY_FIELDS)
         for k, s in self.segment_styles.items():
             prof = self.velocity_profiles.get(s.velocity_profile_id)
             vel_of[k] = prof.velocity if prof is not None else math.nan
+            delay_of[k] = (tuple(getattr(prof, f) for f in DELAY_FIELDS) if prof is not None
+                           else unknown)
         power = np.array([power_of.get(s, math.nan) for s in styles], dtype=float)
         velocity = np.array([vel_of.get(s, math.nan) for s in styles], dtype=float)
+        delays = np.array([delay_of.get(s, unknown) for s in styles],
+                          dtype=float).reshape(-1, len(DELAY_FIELDS))
         return JobSegments(np.concatenate(starts), np.concatenate(ends), power, velocity,
-                           power == 0.0, np.concatenate(pidx), styles)
+                           power == 0.0, np.concatenate(pidx), styles, delays)
 
     @property
     def errors(self) -> List[Problem]:
@@ -287,8 +335,8 @@ def build_job(plan: LayerPlan, power_table: np.ndarray, *, lookup: str = 'backwa
     tag : str
         Path Tag.
     delays : dict, optional
-        ``laser_on_delay``, ``laser_off_delay``, ``mark_delay``, ``polygon_delay`` of the
-        velocity profiles (machine units), default 0.
+        Any of :data:`DELAY_FIELDS` for both velocity profiles [us] (see
+        :class:`VelocityProfile`); those not given are :data:`DEFAULT_DELAYS`.
 
     Returns
     -------
@@ -299,11 +347,14 @@ def build_job(plan: LayerPlan, power_table: np.ndarray, *, lookup: str = 'backwa
     ValueError
         For a table of the wrong size, an infinite or out-of-range power, or bad options.
     """
-    delays = dict(delays or {})
-    unknown = set(delays) - {'laser_on_delay', 'laser_off_delay', 'mark_delay',
-                             'polygon_delay'}
+    delays = {**DEFAULT_DELAYS, **(delays or {})}
+    unknown = set(delays) - set(DELAY_FIELDS)
     if unknown:
-        raise ValueError(f'unknown delays {sorted(unknown)}')
+        raise ValueError(f'unknown delays {sorted(unknown)}; valid: {", ".join(DELAY_FIELDS)}')
+    for name, d in delays.items():
+        if not (math.isfinite(float(d)) and float(d) >= 0):
+            raise ValueError(f'{name} must be a finite delay >= 0 us, got {d!r}')
+    delays = {k: float(d) for k, d in delays.items()}
     prm = plan.params
     profiles = {MARK_PROFILE: VelocityProfile(MARK_PROFILE, float(prm.speed), **delays),
                 JUMP_PROFILE: VelocityProfile(JUMP_PROFILE, float(prm.jump_speed), **delays)}
@@ -390,6 +441,7 @@ def render_job(job: ScanJob) -> bytes:
                    f'      <Mode>{escape(vp.mode)}</Mode>\n'
                    f'      <LaserOnDelay>{float(vp.laser_on_delay)!r}</LaserOnDelay>\n'
                    f'      <LaserOffDelay>{float(vp.laser_off_delay)!r}</LaserOffDelay>\n'
+                   f'      <JumpDelay>{float(vp.jump_delay)!r}</JumpDelay>\n'
                    f'      <MarkDelay>{float(vp.mark_delay)!r}</MarkDelay>\n'
                    f'      <PolygonDelay>{float(vp.polygon_delay)!r}</PolygonDelay>\n'
                    '    </VelocityProfile>\n')
@@ -579,10 +631,13 @@ def _read_profiles(rd: _Reader, root) -> Dict[str, VelocityProfile]:
         if pid in profiles:
             rd.error(el, f'duplicate ID {pid!r}')
         mode, _ = rd.text(el, 'Mode', required=False)
-        profiles[pid] = VelocityProfile(
-            pid, velocity, mode or '',
-            *(rd.number(el, t, required=False, default=0.0) for t in
-              ('LaserOnDelay', 'LaserOffDelay', 'MarkDelay', 'PolygonDelay')))
+        delays = {}
+        for name, tag in zip(DELAY_FIELDS, _DELAY_TAGS):
+            d = rd.number(el, tag, required=False, default=0.0)
+            if math.isfinite(d) and d < 0:
+                rd.error(el, f'{pid!r} has {tag} {d} < 0 us')
+            delays[name] = d
+        profiles[pid] = VelocityProfile(pid, velocity, mode or '', **delays)
     return profiles
 
 

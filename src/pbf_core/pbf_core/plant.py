@@ -5,9 +5,10 @@ What one layer does (:func:`simulate_layer`)
 1. The job (:class:`pbf_core.jobfile.ScanJob`) is sampled at the camera rate with the
    project's convention (:func:`pbf_core.jobfile.job_samples`): positions ``p(0..N_t)``
    along the marks, inputs ``u_t(0..N_t - 1)`` (the power of the mark the laser runs over
-   just after ``p(n)``). The laser follows the marks at their velocity; jump segments are
-   run at their own velocity and give *idle time* (laser off) between the two camera
-   instants around them (delays are not modelled).
+   just after ``p(n)``). The laser follows the marks at their velocity; between two
+   polylines it is off for the jumps (at their own velocity) plus the scanner delays the
+   job's velocity profiles carry (:func:`laser_off_gaps`: mark, jump and laser delays, the
+   RTC timing), the *idle time* between the two camera instants around them.
 2. At every camera period the thermal state of the layer's window advances by the core
    model, :meth:`pbf_core.thermal.ThermalModel.step`, ``x(k+1) = A x(k) + B h(k) u_t(k)``
    with the model's own laser mask ``h(k)`` at ``p(k)`` (``'point'`` by default, the
@@ -62,15 +63,17 @@ Calibration, gain, hot regions (defaults; measured, see ``test_plant.py``)
 * local gain near 250 W with the background rising with power: 0.36 px/W (defaults),
   0.34 px/W (coarse) (200-300 W, short 3 mm tracks); at a fixed background the renderer
   alone gives 0.24 px/W;
-* prism, 0.5 mm voxels: the hot regions are the quantities most sensitive to the
-  discretisation. Edge voxels / interior (depth 3) on prism layer 0: the default cells
-  ``(1, 1, 2, 3, 5, 8, 5)`` 1.46; a single top cell ``(1, 2, 3, 5, 8, 6)`` 1.62 (apex
-  102 px; 1.53 with 4x the sub-steps); uniform 25 layers 1.43 (apex 90 px); uniform with 4x
-  the sub-steps 1.39 (apex 88 px), the converged reference. The default costs ~2x the
-  single-top-cell window's thermal time for edges within ~5 % of the converged model
-  instead of ~15 % too hot. The interior (43.2 px) and the gain agree within 0.3 px and
-  0.01 px/W across all of these. In the demo (region means over layers 0-9): edge 68-70 px,
-  short-track region 64-69 px, interior 43 px;
+* prism, 0.5 mm voxels, the jobs' default scanner delays (356 us laser off between hatch
+  tracks, :data:`pbf_core.jobfile.DEFAULT_DELAYS`), layer 0: edge 50.4 px, short-track
+  region 54.3 px, interior 42.8 px (edge / interior 1.18, short / interior 1.27, apex voxel
+  109 px); the window's z cells hardly matter (a single top cell ``(1, 2, 3, 5, 8, 6)``
+  1.17, uniform 25 layers 1.16) and neither does the mesh (0.1 mm: edge 49.8 px, short
+  55.0 px; 0.05 mm: 47.2 and 51.9 px). Without delays (56-us jumps) the next track starts
+  beside the previous one's still-hot end, where the split into a mesh background and a
+  moving source does not hold: edge / interior 1.48 at 0.2 mm but 7.1 at 0.1 mm (edge
+  304 px), and the z cells change it by 15 %. The delays, which any galvanometer scanner
+  has, keep the plant in the regime it resolves (``test_plant.py`` checks the 0.2 / 0.1 mm
+  agreement within 5 %). The interior and the gain do not depend on any of this;
 * half ellipsoid, 67 degree rotation: the layer mean falls as the mean track length grows
   (rank correlation -0.8 over layers 0-4, asserted <= -0.8: layers 1 and 2, 6.6 and 7.3 mm
   tracks, are within 0.3-0.7 px of each other and swap; the uniform window gives -0.9). The
@@ -101,7 +104,7 @@ Units: mm, s, W, K (rise over ambient).
 from dataclasses import dataclass, field, replace
 import math
 import time
-from typing import List, Optional, Sequence, Tuple, Union
+from typing import Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import scipy.sparse as sp
@@ -115,7 +118,8 @@ from .thermal import Material, STEEL, ThermalModel
 
 __all__ = [
     'PlantConfig', 'PlantState', 'LayerResult', 'LayerInputs', 'new_build', 'layer_inputs',
-    'simulate_layer', 'recoat', 'run_layers', 'window_mask', 'graded_cells', 'Z_CELLS',
+    'simulate_layer', 'recoat', 'run_layers', 'window_mask', 'graded_cells', 'laser_off_gaps',
+    'Z_CELLS',
 ]
 
 MASK_KINDS = ('point', 'distributed', 'gaussian')
@@ -192,7 +196,8 @@ class PlantConfig:
     sampling : {'carry', 'restart'}
         Camera clock over jumps (see :mod:`pbf_core.scanpath`).
     jump_cooling : bool
-        Add the jump time as laser-off cooling (see the module docstring).
+        Add the laser-off time between marks (jumps and the job's scanner delays,
+        :func:`laser_off_gaps`) as cooling (see the module docstring).
     recoat_time : float or None
         None: Assumption 2 (ambient at each new layer); else cooling time [s] after the shift.
     render : pbf_core.render.RenderConfig
@@ -312,9 +317,10 @@ class LayerInputs:
     direction : numpy.ndarray, shape (N_t + 1,)
         Scan direction at each sample [rad from +x].
     idle : numpy.ndarray, shape (N_t,)
-        Laser-off (jump) time inside each camera interval [s].
+        Laser-off time (jumps and scanner delays, :func:`laser_off_gaps`) inside each
+        camera interval [s].
     scan_time : float
-        Mark plus jump time of the layer [s].
+        Mark time plus laser-off time of the layer [s].
     track : numpy.ndarray of int64, shape (N_t + 1,)
         Track id of each sample (a new track after a jump or a turn of more than 10 deg).
     sub_positions : numpy.ndarray, shape (N_t, m, 2)
@@ -508,8 +514,6 @@ def layer_inputs(job: jobfile.ScanJob, config: Optional[PlantConfig] = None) -> 
     jumps = np.flatnonzero(seg.jump)
     if jumps.size and not np.all(seg.velocity[jumps] > 0):
         raise ValueError('jump segments need a positive velocity')
-    seg_time = np.where(seg.jump, lengths / np.where(seg.jump, seg.velocity, 1.0), 0.0)
-    jump_before = np.concatenate([[0.0], np.cumsum(seg_time)])[mi]   # idle before mark j
     # the same sampling as jobfile.job_samples, keeping arc and vector
     starts, ends = seg.starts[mi], seg.ends[mi]
     after_jump = np.concatenate([[True], np.diff(mi) > 1])
@@ -517,10 +521,11 @@ def layer_inputs(job: jobfile.ScanJob, config: Optional[PlantConfig] = None) -> 
     s = sample_marks(starts, ends, vel / config.sample_rate, config.sampling, runs)
     if not np.array_equal(s.positions, js.positions):
         raise RuntimeError('plant sampling disagrees with pbf_core.jobfile.job_samples')
-    idle = np.diff(jump_before[s.vector])          # jump time between two camera instants
+    off_before = np.concatenate([[0.0], np.cumsum(laser_off_gaps(seg, mi, runs))])
+    idle = np.diff(off_before[s.vector])           # laser-off time between two camera instants
     d = ends[s.vector] - starts[s.vector]
     direction = np.arctan2(d[:, 1], d[:, 0])
-    scan_time = float(lengths[mi].sum() / vel + seg_time.sum())
+    scan_time = float(lengths[mi].sum() / vel + off_before[-1])
     # track ids of the marks: new after a jump (or a path break) or a turn > 10 deg
     ang = np.arctan2((ends - starts)[:, 1], (ends - starts)[:, 0])
     turn = np.abs(np.angle(np.exp(1j * np.diff(ang)))) > math.radians(10.0)
@@ -536,6 +541,69 @@ def layer_inputs(job: jobfile.ScanJob, config: Optional[PlantConfig] = None) -> 
     sub_pos = starts[j] + t[..., None] * (ends[j] - starts[j])
     return LayerInputs(js.positions, np.asarray(js.power, dtype=float), vel, direction, idle,
                        scan_time, track_of[s.vector], sub_pos, track_of[j])
+
+
+def laser_off_gaps(seg: jobfile.JobSegments, marks: np.ndarray, runs: np.ndarray) -> np.ndarray:
+    """Laser-off time between consecutive marks, with the scanner's delays [s].
+
+    The timing of a SCANLAB RTC board (RTC5 manual, "Scanner delays"): after the last mark
+    of a polyline the board waits the mark delay, the laser going off ``laser_off_delay``
+    after the mark's end; each jump takes its length over the jump speed plus the jump
+    delay; the laser goes on ``laser_on_delay`` after the next mark starts. With laser
+    delays tuned to the mirrors' lag (the usual state) the laser marks each vector exactly,
+    and the laser is off between two polylines for::
+
+        mark_delay - laser_off_delay + sum(jump time + jump_delay) + laser_on_delay
+
+    (mark and laser delays of the marks before and after, jump delays of the jump
+    segments; a new polyline with no jump segment before it, an implicit jump, takes the
+    next mark's jump delay), never less than 0. Chained marks (one polyline) have no gap:
+    the polygon delay, with the laser on, is not modelled.
+
+    Parameters
+    ----------
+    seg : pbf_core.jobfile.JobSegments
+        The job's segments.
+    marks : numpy.ndarray of int
+        Indices of the marked segments, in order.
+    runs : numpy.ndarray of int
+        Polyline (run) id of each mark (:func:`pbf_core.scanpath.mark_runs`).
+
+    Returns
+    -------
+    numpy.ndarray, shape (len(marks) - 1,)
+        Laser-off time before marks ``1 ..`` [s].
+
+    Raises
+    ------
+    ValueError
+        If a segment between or at the marks has an unknown velocity profile (no delays).
+    """
+    if len(marks) < 2:
+        return np.zeros(0)
+    lengths = seg.lengths
+    with np.errstate(divide='ignore', invalid='ignore'):
+        travel = np.where(seg.jump, lengths / np.where(seg.jump, seg.velocity, 1.0), 0.0)
+    jd = np.where(seg.jump, seg.delay('jump_delay'), 0.0) * 1e-6
+    if not (np.all(np.isfinite(jd)) and np.all(np.isfinite(travel))):
+        raise ValueError('a jump segment has an unknown velocity profile (speed, delays)')
+    c_travel = np.concatenate([[0.0], np.cumsum(travel)])
+    c_jd = np.concatenate([[0.0], np.cumsum(jd)])
+    c_jumps = np.concatenate([[0], np.cumsum(seg.jump)])
+    a, b = marks[:-1] + 1, marks[1:]               # segments strictly between two marks
+    between = c_travel[b] - c_travel[a]
+    n_jumps = c_jumps[b] - c_jumps[a]
+    new_run = np.asarray(runs)[1:] != np.asarray(runs)[:-1]
+    md = seg.delay('mark_delay')[marks] * 1e-6
+    off = seg.delay('laser_off_delay')[marks] * 1e-6
+    on = seg.delay('laser_on_delay')[marks] * 1e-6
+    own_jd = seg.delay('jump_delay')[marks] * 1e-6
+    jump_delay = np.where(n_jumps > 0, c_jd[b] - c_jd[a], own_jd[1:])
+    delays = md[:-1] - off[:-1] + jump_delay + on[1:]
+    if not np.all(np.isfinite(delays[new_run])):
+        raise ValueError('a mark has an unknown velocity profile (no delays)')
+    gap = between + np.where(new_run, np.nan_to_num(delays), 0.0)
+    return np.maximum(gap, 0.0)
 
 
 def _laser_masks(model: ThermalModel, points: np.ndarray, kind: str, kwargs) -> sp.csr_matrix:
@@ -736,7 +804,7 @@ def _shift_graded(x: np.ndarray, shape: Sequence[int], cells: Sequence[int]) -> 
 
 def run_layers(part: Part, layers: int, config: Optional[PlantConfig] = None,
                power: float = 250.0, seed: int = 0, scan_params=None,
-               grid=None) -> List[LayerResult]:
+               grid=None, delays: Optional[Dict[str, float]] = None) -> List[LayerResult]:
     """Open loop at constant power for layers ``0 .. layers - 1`` (tests, benchmarks).
 
     Parameters
@@ -755,6 +823,9 @@ def run_layers(part: Part, layers: int, config: Optional[PlantConfig] = None,
         Scan plan parameters.
     grid : pbf_core.grid.VoxelGrid, optional
         Voxel grid of the jobs.
+    delays : dict, optional
+        Scanner delays of the jobs [us] (:func:`pbf_core.jobfile.build_job`; default
+        :data:`pbf_core.jobfile.DEFAULT_DELAYS`).
 
     Returns
     -------
@@ -769,7 +840,7 @@ def run_layers(part: Part, layers: int, config: Optional[PlantConfig] = None,
     for lay in range(layers):
         plan = plan_layer(part, lay, scan_params, grid)
         job = jobfile.build_job(plan, np.full(plan.num_voxels, np.nan), nominal_power=power,
-                                max_power=max(400.0, power))
+                                max_power=max(400.0, power), delays=delays)
         res = simulate_layer(job, state, config, rng, ren)
         out.append(res)
         state = recoat(state, res, config)

@@ -12,9 +12,15 @@ The file states its conversions in a ``;`` comment header:
   scale, so one DAC step is 0.098 W. It is written before the first mark and before every
   mark whose power differs from the previous one.
 
-Commands: ``set_start_list 1``, ``set_jump_speed``, ``set_mark_speed``, ``jump_abs X Y``,
-``write_da_x N V``, ``mark_abs X Y``, ``set_end_of_list``. A jump segment of the job (zero
-power) and the move to a new path's start become ``jump_abs``.
+* delays (the job's velocity profiles, microseconds in the SCAN XML): ``set_laser_delays
+  on off`` in 0.5 us units and ``set_scanner_delays jump mark polygon`` in 10 us units, the
+  RTC5's units, rounded; written before the first mark and again before a mark whose
+  profile's delays differ (each mark takes all five from its own velocity profile).
+
+Commands: ``set_start_list 1``, ``set_jump_speed``, ``set_mark_speed``,
+``set_laser_delays``, ``set_scanner_delays``, ``jump_abs X Y``, ``write_da_x N V``,
+``mark_abs X Y``, ``set_end_of_list``. A jump segment of the job (zero power) and the move to
+a new path's start become ``jump_abs``.
 """
 
 from __future__ import annotations
@@ -26,7 +32,7 @@ from typing import Dict, List, Optional, Tuple, Union
 
 import numpy as np
 
-from .jobfile import atomic_write, ScanJob
+from .jobfile import atomic_write, DELAY_FIELDS, ScanJob
 
 __all__ = ['Rtc5Config', 'Rtc5List', 'render_rtc5', 'write_rtc5', 'read_rtc5']
 
@@ -129,6 +135,8 @@ def render_rtc5(job: ScanJob, config: Optional[Rtc5Config] = None) -> str:
            f'{cfg.dac_full_scale}) on analog output {cfg.dac_channel} '
            f'({cfg.dac_bits}-bit, write_da_x = write_da_{cfg.dac_channel}_list)',
            f'; dac_to_power: P_W = dac * {cfg.laser_max_power!r} / {cfg.dac_full_scale}',
+           '; laser_delays: set_laser_delays on off, units of 0.5 us',
+           '; scanner_delays: set_scanner_delays jump mark polygon, units of 10 us',
            'set_start_list 1']
     jump_speed = seg.velocity[seg.jump][0] if np.any(seg.jump) else None
     if jump_speed is None:
@@ -136,9 +144,15 @@ def render_rtc5(job: ScanJob, config: Optional[Rtc5Config] = None) -> str:
         jump_speed = jumps[0].velocity if jumps else None
     if jump_speed is not None:
         out.append(f'set_jump_speed {float(jump_speed) * k / 1000.0!r}')
+    d_us = seg.delays if seg.delays is not None else np.zeros((len(ends), len(DELAY_FIELDS)))
+    if np.any(~np.isfinite(d_us[marks])) or np.any(d_us[marks] < 0):
+        raise ValueError('every mark needs known delays >= 0 for RTC5 export')
+    col = {name: i for i, name in enumerate(DELAY_FIELDS)}
     cur = None
     cur_dac = None
     cur_speed = None
+    cur_laser = None
+    cur_scanner = None
     for i in range(len(ends)):
         if seg.jump[i]:
             out.append(f'jump_abs {ends[i, 0]} {ends[i, 1]}')
@@ -150,6 +164,16 @@ def render_rtc5(job: ScanJob, config: Optional[Rtc5Config] = None) -> str:
         if seg.velocity[i] != cur_speed:
             cur_speed = seg.velocity[i]
             out.append(f'set_mark_speed {float(cur_speed) * k / 1000.0!r}')
+        laser = tuple(int(round(d_us[i, col[f]] * 2.0))
+                      for f in ('laser_on_delay', 'laser_off_delay'))
+        if laser != cur_laser:
+            cur_laser = laser
+            out.append(f'set_laser_delays {laser[0]} {laser[1]}')
+        scanner = tuple(int(round(d_us[i, col[f]] / 10.0))
+                        for f in ('jump_delay', 'mark_delay', 'polygon_delay'))
+        if scanner != cur_scanner:
+            cur_scanner = scanner
+            out.append(f'set_scanner_delays {scanner[0]} {scanner[1]} {scanner[2]}')
         if dac[i] != cur_dac:
             cur_dac = dac[i]
             out.append(f'write_da_x {cfg.dac_channel} {cur_dac}')
@@ -189,7 +213,8 @@ class Rtc5List:
 
 
 _ARITY = {'set_start_list': 1, 'set_end_of_list': 0, 'set_jump_speed': 1, 'set_mark_speed': 1,
-          'jump_abs': 2, 'mark_abs': 2, 'write_da_x': 2}
+          'jump_abs': 2, 'mark_abs': 2, 'write_da_x': 2, 'set_laser_delays': 2,
+          'set_scanner_delays': 3}
 
 
 def read_rtc5(source: Union[str, os.PathLike]) -> Rtc5List:

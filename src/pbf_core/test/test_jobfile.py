@@ -228,3 +228,34 @@ def test_jump_style_is_valid_whatever_the_laser_range(plans):
     too_low = good.decode().replace('<Power>250.0</Power>', '<Power>100.0</Power>')
     with pytest.raises(jobfile.JobFileError, match='outside the laser range'):
         jobfile.read_job(too_low.encode(), power_range=(150.0, 350.0))
+
+
+def test_delays_are_written_read_and_checked(plans, tmp_path):
+    plan = plans['prism']
+    job = jobfile.build_job(plan, _table(plan))
+    assert all(getattr(vp, name) == jobfile.DEFAULT_DELAYS[name]
+               for vp in job.velocity_profiles.values() for name in jobfile.DELAY_FIELDS)
+    job = jobfile.build_job(plan, _table(plan), delays={'jump_delay': 310.0, 'mark_delay': 0})
+    path = tmp_path / 'scan_0.xml'
+    jobfile.save_job(job, path)
+    text = path.read_text()
+    # ALSAM element order: LaserOnDelay, LaserOffDelay, JumpDelay, MarkDelay, PolygonDelay
+    assert ('<LaserOffDelay>100.0</LaserOffDelay>\n      <JumpDelay>310.0</JumpDelay>\n'
+            '      <MarkDelay>0.0</MarkDelay>') in text
+    seg = jobfile.read_job(path).segments()
+    assert np.all(seg.delay('jump_delay') == 310.0) and np.all(seg.delay('mark_delay') == 0.0)
+    assert np.all(seg.delay('laser_on_delay') == jobfile.DEFAULT_DELAYS['laser_on_delay'])
+    with pytest.raises(ValueError, match='unknown delays'):
+        jobfile.build_job(plan, _table(plan), delays={'jump_dly': 1.0})
+    with pytest.raises(ValueError, match='mark_delay must be a finite delay >= 0'):
+        jobfile.build_job(plan, _table(plan), delays={'mark_delay': -1.0})
+    bad = tmp_path / 'bad.xml'
+    bad.write_text(text.replace('<JumpDelay>310.0</JumpDelay>', '<JumpDelay>-5</JumpDelay>', 1))
+    with pytest.raises(jobfile.JobFileError, match='JumpDelay -5.0 < 0 us'):
+        jobfile.read_job(bad)
+
+
+def test_fixture_without_jump_delay_reads_as_zero():
+    job = jobfile.read_job(FIXTURE, strict=False)
+    profiles = list(job.velocity_profiles.values())
+    assert profiles and all(p.jump_delay == 0.0 and p.laser_on_delay == 500.0 for p in profiles)

@@ -4,7 +4,7 @@ from dataclasses import replace
 import math
 
 import numpy as np
-from pbf_core import geometry, jobfile, meltpool, plant, regions, scanpath
+from pbf_core import geometry, jobfile, meltpool, metrics, plant, regions, scanpath
 from pbf_core import render as rd
 from pbf_core.thermal import ThermalModel
 import pytest
@@ -24,10 +24,10 @@ def _block(width=4.0, height=3.0):
                          section_at=lambda z: sec)
 
 
-def _job(tracks, power=250.0, jump_speed=2000.0):
+def _job(tracks, power=250.0, jump_speed=2000.0, **delays):
     """Build a job of straight tracks ``[(start, end), ...]`` joined by jumps."""
-    profiles = {'mark': jobfile.VelocityProfile('mark', 800.0),
-                'jump': jobfile.VelocityProfile('jump', jump_speed)}
+    profiles = {'mark': jobfile.VelocityProfile('mark', 800.0, **delays),
+                'jump': jobfile.VelocityProfile('jump', jump_speed, **delays)}
     styles = {'p': jobfile.SegmentStyle('p', 'mark', power),
               'jump': jobfile.SegmentStyle('jump', 'jump', 0.0)}
     ends, st = [], []
@@ -123,6 +123,56 @@ def test_jump_time_and_scan_time():
     assert inp.idle.sum() == pytest.approx(0.2 / 1000.0)
     assert np.count_nonzero(inp.idle) == 1
     assert set(np.unique(inp.track)) == {0, 1}
+
+
+def test_scanner_delays_are_laser_off_time():
+    # RTC timing: mark delay - laser-off delay + jump + jump delay + laser-on delay.
+    d = {'mark_delay': 100.0, 'laser_off_delay': 30.0, 'jump_delay': 250.0,
+         'laser_on_delay': 40.0, 'polygon_delay': 50.0}
+    gap = (100.0 - 30.0 + 250.0 + 40.0) * 1e-6 + 0.2 / 1000.0
+    inp = plant.layer_inputs(_job(TWO_TRACKS, jump_speed=1000.0, **d), COARSE)
+    assert inp.scan_time == pytest.approx(6.0 / 800.0 + gap, rel=1e-12)
+    assert inp.idle.sum() == pytest.approx(gap, rel=1e-12)
+    assert np.count_nonzero(inp.idle) == 1
+    # An implicit jump (two paths, no jump segment) takes the delays but no travel time.
+    job = _job(TWO_TRACKS[:1], **d)
+    job.paths.append(jobfile.JobPath('hatch', np.array(TWO_TRACKS[1][0], float),
+                                     np.array([TWO_TRACKS[1][1]], float), ['p']))
+    assert plant.layer_inputs(job, COARSE).idle.sum() == pytest.approx(360e-6, rel=1e-12)
+    # A laser-off delay longer than everything else leaves no negative gap.
+    late = {**d, 'laser_off_delay': 5000.0}
+    assert plant.layer_inputs(_job(TWO_TRACKS, **late), COARSE).idle.sum() == 0.0
+
+
+def _region_means(part, config, delays=None):
+    """Edge, interior and short-track means of prism layer 0 (0.5 mm voxels)."""
+    params = scanpath.ScanParams(voxel_size=0.5)
+    res = plant.run_layers(part, 1, config, scan_params=params, delays=delays)[0]
+    plan = scanpath.plan_layer(part, 0, params)
+    q = plan.average_operator()
+    counts = np.asarray((q != 0).sum(axis=1)).ravel()
+    y = np.where(counts > 0, q @ meltpool.area(res.frames), np.nan)
+    shape = (plan.grid.ny, plan.grid.nx)
+    masks = metrics.region_masks(counts.reshape(shape) > 0, plan.hatch_angle)
+    return {k: float(np.nanmean(y.reshape(shape)[masks[k]]))
+            for k in ('edge', 'interior', 'short')}
+
+
+def test_hot_regions_converge_with_the_mesh_given_scanner_delays():
+    # Mesh refinement (0.2 -> 0.1 mm) as the independent check of the hot regions. With the
+    # default delays the laser is off 356 us between tracks and the maps agree within 5 %;
+    # with none (56 us jumps) the next track starts beside the previous one's still-hot end
+    # and the 0.1 mm mesh's edges run more than twice as hot: a regime the plant's
+    # mesh-plus-moving-source split does not resolve, hence the default delays.
+    part = geometry.prism()
+    fine = plant.PlantConfig(mesh_size=0.1)
+    coarse_d, fine_d = _region_means(part, plant.PlantConfig()), _region_means(part, fine)
+    for k in ('edge', 'interior', 'short'):
+        assert fine_d[k] == pytest.approx(coarse_d[k], rel=0.05), (k, coarse_d, fine_d)
+    zero = dict.fromkeys(jobfile.DELAY_FIELDS, 0.0)
+    coarse_0 = _region_means(part, plant.PlantConfig(), zero)
+    fine_0 = _region_means(part, fine, zero)
+    assert fine_0['edge'] > 2.0 * coarse_0['edge'] and coarse_0['edge'] > coarse_d['edge']
 
 
 def _layer_maps(part, layers, config, params):

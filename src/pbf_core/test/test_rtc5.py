@@ -58,3 +58,21 @@ def test_reader_rejects_unknown_command(tmp_path):
     path.write_text('; layer: 0\nset_start_list 1\nfire_laser 3\n')
     with pytest.raises(ValueError, match='line 3'):
         rtc5.read_rtc5(path)
+
+
+def test_delays_are_written_in_rtc5_units(job, tmp_path):
+    # Default job delays: laser on/off 100 us (0.5 us units: 200), jump 200, mark 100,
+    # polygon 50 us (10 us units: 20, 10, 5); written once, before the first mark.
+    path = tmp_path / 'delays.rtc5'
+    rtc5.write_rtc5(job, path)
+    lst = rtc5.read_rtc5(path)
+    cmds = [c for c in lst.commands if c[0] in ('set_laser_delays', 'set_scanner_delays')]
+    assert cmds == [('set_laser_delays', (200.0, 200.0)),
+                    ('set_scanner_delays', (20.0, 10.0, 5.0))]
+    names = [c[0] for c in lst.commands]
+    assert names.index('set_scanner_delays') < names.index('mark_abs')
+    plan = scanpath.plan_layer(geometry.prism(), 0)
+    odd = jobfile.build_job(plan, np.full(plan.num_voxels, 250.0),
+                            delays={'jump_delay': 333.0, 'laser_on_delay': 12.25})
+    text = rtc5.render_rtc5(odd)
+    assert 'set_scanner_delays 33 10 5\n' in text and 'set_laser_delays 24 200\n' in text

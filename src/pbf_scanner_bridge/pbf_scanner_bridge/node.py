@@ -63,6 +63,20 @@ PARAMS = (
           1e-6, 10000.0),
     Param('power_resolution', 0.1, 'power quantisation of the job file [W]', 1e-3, 10.0,
           read_only=True),
+    Param('laser_on_delay', jobfile.DEFAULT_DELAYS['laser_on_delay'],
+          'LaserOnDelay of the job: laser on after a mark starts [us]', 0.0, 1.0e5,
+          read_only=True),
+    Param('laser_off_delay', jobfile.DEFAULT_DELAYS['laser_off_delay'],
+          'LaserOffDelay of the job: laser off after a mark ends [us]', 0.0, 1.0e5,
+          read_only=True),
+    Param('jump_delay', jobfile.DEFAULT_DELAYS['jump_delay'],
+          'JumpDelay of the job: wait after a jump, laser off [us]', 0.0, 1.0e5, read_only=True),
+    Param('mark_delay', jobfile.DEFAULT_DELAYS['mark_delay'],
+          'MarkDelay of the job: wait after the last mark of a polyline [us]', 0.0, 1.0e5,
+          read_only=True),
+    Param('polygon_delay', jobfile.DEFAULT_DELAYS['polygon_delay'],
+          'PolygonDelay of the job: wait between chained marks, laser on [us]', 0.0, 1.0e5,
+          read_only=True),
     Param('wait_for_subscribers', 0, 'LayerJob subscribers (plant, voxelizer, recorder ...) to '
           'wait for before the first job goes out', 0, 100),
     Param('wait_timeout', 30.0, 'longest wait for those subscribers [s]', 0.0, 3600.0),
@@ -208,7 +222,8 @@ class ScannerBridge(Node):
         job = jobfile.build_job(plan, self.last_good, lookup=v['lookup'],
                                 nominal_power=v['nominal_power'], min_power=v['min_power'],
                                 max_power=v['max_power'],
-                                power_resolution=v['power_resolution'])
+                                power_resolution=v['power_resolution'],
+                                delays={k: v[k] for k in jobfile.DELAY_FIELDS})
         xml = self.job_dir / f'scan_{layer}.xml'
         # The RTC5 list first, the SCAN XML (the file the LayerJob names) last: a crash in
         # between leaves a new list beside the old job, never a new job beside an old list.
