@@ -4,16 +4,16 @@
 
 Prints JSON lines ``{"name", "value", "unit", "baseline", "ratio"}``; every baseline is
 measured in the same command. Open loop at 250 W with the default :class:`PlantConfig`
-(0.2 mm elements, a 1 mm deep window of 25 layers as 6 graded cells, noise on), one layer
-each of
+(0.2 mm elements, a 1 mm deep window of 25 layers as 6 graded cells, noise on; the jobs'
+default scanner delays), one layer each of
 
 * the prism (layer 0) and the half ellipsoid's largest layer (layer 0).
 
 Lines per part (``<part>`` = ``prism`` or ``ellipsoid``):
 
 * ``plant_<part>_wall_s``: wall time to simulate the layer; baseline = the machine's scan
-  time of the layer (marks + jumps); ``ratio`` = baseline / value = the real-time factor
-  (>= 1: faster than the machine).
+  time of the layer (marks, jumps and delays); ``ratio`` = baseline / value = the
+  real-time factor (>= 1: faster than the machine).
 * ``plant_<part>_thermal_ms_per_frame``: thermal cost per camera frame (two core-model
   steps: background and current track, :meth:`ThermalModel.step_sparse`, float32 at the
   default ``PlantConfig.dtype``); baseline = one

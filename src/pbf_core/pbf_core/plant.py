@@ -33,9 +33,9 @@ The window
 The thermal window covers the part's footprint over all layers plus ``margin``; elements
 are ``mesh_size`` wide; in z the window covers ``window_layers`` layers (default 25 layers,
 1 mm, so that heat is carried from track to track: DESIGN.md section 9) as graded cells
-(``z_cells='graded'``, :func:`graded_cells`): the two top cells are single layers (40 um:
-the layer being scanned and the one below), the cells below them hold 2, 3, 5, 8, 5 layers,
-7 cells instead of 25 (``z_cells='uniform'`` keeps one layer per cell). A cell is solid where the
+(``z_cells='graded'``, :func:`graded_cells`): the top cell is a single layer (40 um, the
+layer being scanned), the cells below it hold 2, 3, 5, 8, 6 layers, 6 cells instead of 25
+(``z_cells='uniform'`` keeps one layer per cell). A cell is solid where the
 part's section of the layer at (or just below) its centre contains the element's centre
 (the build plate, solid, below layer 0); powder is removed (``powder_mode='excluded'``:
 adiabatic part edges; loose powder conducts ~100 times less than the part). With a finite
@@ -57,8 +57,8 @@ Calibration, gain, hot regions (defaults; measured, see ``test_plant.py``)
 ----------------------------------------------------------------------------
 * The camera exposure is calibrated with the prism's interior background
   (:data:`pbf_core.render.NOMINAL_INTERIOR_BACKGROUND`, 160 K; the median background of
-  prism layer 0 is 166 K with the graded default, 165 K with the uniform window): interior
-  melt-pool area at 250 W, 0.8 m/s: 43.1 px (defaults), 41.3 px (0.2 mm, 12 layers as cells
+  prism layer 0 is 160 K with the graded default and with the uniform window): interior
+  melt-pool area at 250 W, 0.8 m/s: 42.8 px (defaults), 41.3 px (0.2 mm, 12 layers as cells
   of 1, 2, 3, 6);
 * local gain near 250 W with the background rising with power: 0.36 px/W (defaults),
   0.34 px/W (coarse) (200-300 W, short 3 mm tracks); at a fixed background the renderer
@@ -129,13 +129,12 @@ GRADING_RATIO = 1.6
 
 
 def graded_cells(layers: int, ratio: float = GRADING_RATIO) -> Tuple[int, ...]:
-    """Layer counts of a graded window, top cell first: ``1, 1, 2, 3, 5, 8, ...``.
+    """Layer counts of a graded window, top cell first: ``1, 2, 3, 5, 8, ...``.
 
-    The two top cells are single layers (the one being scanned and the one below); each next
-    one is ``ratio`` times the one above it, rounded (at least one layer more), until
-    ``layers`` are used; a remainder of at least half the last cell is a cell of its own, a
-    smaller one joins the last cell. 25 layers give ``(1, 1, 2, 3, 5, 8, 5)``, 12 give
-    ``(1, 1, 2, 3, 5)``.
+    The top cell is a single layer (the one being scanned); each next one is ``ratio`` times
+    the one above it, rounded (at least one layer more), until ``layers`` are used; a
+    remainder of at least half the last cell is a cell of its own, a smaller one joins the
+    last cell. 25 layers give ``(1, 2, 3, 5, 8, 6)``, 12 give ``(1, 2, 3, 6)``.
 
     Parameters
     ----------
@@ -151,10 +150,10 @@ def graded_cells(layers: int, ratio: float = GRADING_RATIO) -> Tuple[int, ...]:
     layers = int(layers)
     if layers < 1:
         raise ValueError(f'layers must be >= 1, got {layers!r}')
-    # Two single-layer cells on top: the layer being scanned and the one below it, into which
-    # the track's heat goes first. With one (1, 2, 3, 5, 8, 6) edges ran ~15 % hotter than on
-    # the converged uniform window; with two, within ~5 % (edge/interior 1.46 against 1.39).
-    cells = [1, 1][:layers]
+    # One single-layer top cell. Prism layer 0 with the default scanner delays: edge/interior
+    # 1.17 against 1.16 on the uniform window and 1.18 with two single-layer top cells (which
+    # were needed, 1.46 against 1.62, only while the jobs had no delays: design notes).
+    cells = [1]
     while sum(cells) < layers:
         nxt = max(int(round(cells[-1] * ratio)), cells[-1] + 1)
         rest = layers - sum(cells)

@@ -66,7 +66,7 @@ PARAMS = (
           read_only=True),
     Param('z_cells', _DEFAULT.z_cells if isinstance(_DEFAULT.z_cells, str)
           else ','.join(map(str, _DEFAULT.z_cells)),
-          'layers per window cell in z, top first: graded, uniform or e.g. 1,1,2,3,5,8,5 '
+          'layers per window cell in z, top first: graded, uniform or e.g. 1,2,3,5,8,6 '
           '(summing to window_layers)', check=_z_cells_check, read_only=True),
     Param('margin', _DEFAULT.margin, 'window margin around the part footprint [mm]', 0.0,
           10.0, read_only=True),
