@@ -119,7 +119,7 @@ from .thermal import Material, STEEL, ThermalModel
 __all__ = [
     'PlantConfig', 'PlantState', 'LayerResult', 'LayerInputs', 'new_build', 'layer_inputs',
     'simulate_layer', 'recoat', 'run_layers', 'window_mask', 'graded_cells', 'laser_off_gaps',
-    'Z_CELLS',
+    'short_turnarounds', 'MIN_TURNAROUND_OFF_TIME', 'NEIGHBOUR_DISTANCE', 'Z_CELLS',
 ]
 
 MASK_KINDS = ('point', 'distributed', 'gaussian')
@@ -603,6 +603,54 @@ def laser_off_gaps(seg: jobfile.JobSegments, marks: np.ndarray, runs: np.ndarray
         raise ValueError('a mark has an unknown velocity profile (no delays)')
     gap = between + np.where(new_run, np.nan_to_num(delays), 0.0)
     return np.maximum(gap, 0.0)
+
+
+MIN_TURNAROUND_OFF_TIME = 300e-6
+"""Shortest laser-off time [s] between neighbouring tracks that the plant resolves.
+
+From the mesh study in docs/design-notes.md ("Scanner delays"): prism layer 0, hot-region
+means on 0.2 and 0.1 mm meshes differ by 12 % at 200 us, 7 % at 250 us, 1-2 % at 356 us and
+more than a factor of 2 at 56 us (no delays).
+"""
+
+NEIGHBOUR_DISTANCE = 0.5
+"""Jumps up to this long [mm] join neighbouring tracks (turnarounds of a hatch)."""
+
+
+def short_turnarounds(job: jobfile.ScanJob,
+                      min_off_time: float = MIN_TURNAROUND_OFF_TIME) -> Tuple[int, int, float]:
+    """Count the turnarounds whose laser-off time is below what the plant resolves.
+
+    A turnaround is a gap between two polylines whose ends are at most
+    :data:`NEIGHBOUR_DISTANCE` apart; its off time is :func:`laser_off_gaps`.
+
+    Parameters
+    ----------
+    job : pbf_core.jobfile.ScanJob
+        The layer's job.
+    min_off_time : float
+        Threshold [s].
+
+    Returns
+    -------
+    (int, int, float)
+        Turnarounds below ``min_off_time``, all turnarounds, and the shortest off time [s]
+        (``inf`` without turnarounds).
+    """
+    seg = job.segments()
+    mi = np.flatnonzero(~seg.jump)
+    if mi.size < 2:
+        return 0, 0, math.inf
+    starts, ends = seg.starts[mi], seg.ends[mi]
+    runs = mark_runs(starts, ends, breaks=np.concatenate([[True], np.diff(mi) > 1]))
+    gaps = laser_off_gaps(seg, mi, runs)
+    new = np.asarray(runs)[1:] != np.asarray(runs)[:-1]
+    dist = np.hypot(*(starts[1:] - ends[:-1]).T)
+    turn = new & (dist <= NEIGHBOUR_DISTANCE)
+    if not np.any(turn):
+        return 0, 0, math.inf
+    return (int(np.count_nonzero(gaps[turn] < min_off_time)), int(np.count_nonzero(turn)),
+            float(gaps[turn].min()))
 
 
 def _laser_masks(model: ThermalModel, points: np.ndarray, kind: str, kwargs) -> sp.csr_matrix:

@@ -144,6 +144,22 @@ def test_scanner_delays_are_laser_off_time():
     assert plant.layer_inputs(_job(TWO_TRACKS, **late), COARSE).idle.sum() == 0.0
 
 
+def test_short_turnarounds_are_counted():
+    plan = scanpath.plan_layer(geometry.prism(), 0)
+    table = np.full(plan.num_voxels, 250.0)
+    short, turns, shortest = plant.short_turnarounds(jobfile.build_job(plan, table))
+    # default delays: 100 + 200 us plus the jump along the apex edges (0.1 mm across, 0.05 mm
+    # along the edge: 0.112 mm at 2000 mm/s), at every turnaround
+    jump = math.hypot(0.1, 0.05) / 2000.0
+    assert short == 0 and turns == len(plan.vectors.starts) - 1
+    assert shortest == pytest.approx(300e-6 + jump, rel=1e-4)
+    zero = dict.fromkeys(jobfile.DELAY_FIELDS, 0.0)
+    short, turns, shortest = plant.short_turnarounds(jobfile.build_job(plan, table,
+                                                                       delays=zero))
+    assert short == turns > 0 and shortest == pytest.approx(jump, rel=1e-3)
+    assert plant.short_turnarounds(_job(TWO_TRACKS[:1])) == (0, 0, math.inf)
+
+
 def _region_means(part, config, delays=None):
     """Edge, interior and short-track means of prism layer 0 (0.5 mm voxels)."""
     params = scanpath.ScanParams(voxel_size=0.5)

@@ -191,6 +191,14 @@ class SimPlant(Node):
             self.state = replace(self.state, layer=layer, x=np.zeros_like(self.state.x))
         rng = np.random.default_rng([self.values['seed'], layer])
         try:
+            short, turns, shortest = plant.short_turnarounds(job)
+            if short:
+                self.get_logger().warning(
+                    f'layer {layer}: {short} of {turns} turnarounds have the laser off for '
+                    f'less than {plant.MIN_TURNAROUND_OFF_TIME * 1e6:.0f} us (shortest '
+                    f'{shortest * 1e6:.0f} us); the plant does not resolve those, their melt '
+                    'pools depend on the mesh: give the job scanner delays (JumpDelay, '
+                    'MarkDelay; docs/design-notes.md, "Scanner delays")')
             result = plant.simulate_layer(job, self.state, config, rng, self.renderer)
         except ValueError as exc:
             self.get_logger().error(f'job for layer {layer} refused: {exc}')

@@ -85,13 +85,13 @@ def harness(monkeypatch):
 
 
 def write_job(directory: Path, layer: int, power: float = 250.0, max_power: float = 350.0,
-              name=None):
+              name=None, delays=None):
     """Write the prism's job of ``layer`` at a constant power; return (LayerJob, N_t)."""
     plan = plan_layer(PART, layer, SCAN, GRID)
     path = directory / (name or f'scan_{layer}.xml')
     sha = jobfile.write_job(plan, np.full(GRID.num_voxels, power), path, lookup='forward',
                             nominal_power=min(power, 250.0), min_power=150.0,
-                            max_power=max_power)
+                            max_power=max_power, delays=delays)
     return job_msg(layer, path, sha, plan.num_samples), plan.num_samples
 
 
@@ -162,3 +162,13 @@ def test_layer_already_run_refused_then_next_job_runs(harness, tmp_path):
     job1, n1 = write_job(tmp_path, 1)
     harness.runs(job1, n1)
     assert harness.plant.run_layers == {0, 1}
+
+
+def test_job_without_scanner_delays_runs_with_one_warning(harness, tmp_path):
+    job, n = write_job(tmp_path, 0, delays=dict.fromkeys(jobfile.DELAY_FIELDS, 0.0))
+    harness.runs(job, n)
+    warned = harness.log.find('warning', 'turnarounds have the laser off')
+    assert len(warned) == 1 and 'layer 0: 99 of 99' in warned[0], warned
+    job, n = write_job(tmp_path, 1)              # default delays: no warning
+    harness.runs(job, n)
+    assert len(harness.log.find('warning', 'turnarounds')) == 1
