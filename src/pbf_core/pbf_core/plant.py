@@ -515,8 +515,7 @@ def layer_inputs(job: jobfile.ScanJob, config: Optional[PlantConfig] = None) -> 
         raise ValueError('jump segments need a positive velocity')
     # the same sampling as jobfile.job_samples, keeping arc and vector
     starts, ends = seg.starts[mi], seg.ends[mi]
-    after_jump = np.concatenate([[True], np.diff(mi) > 1])
-    runs = mark_runs(starts, ends, breaks=after_jump)
+    after_jump, runs = _polylines(seg, mi)
     s = sample_marks(starts, ends, vel / config.sample_rate, config.sampling, runs)
     if not np.array_equal(s.positions, js.positions):
         raise RuntimeError('plant sampling disagrees with pbf_core.jobfile.job_samples')
@@ -540,6 +539,12 @@ def layer_inputs(job: jobfile.ScanJob, config: Optional[PlantConfig] = None) -> 
     sub_pos = starts[j] + t[..., None] * (ends[j] - starts[j])
     return LayerInputs(js.positions, np.asarray(js.power, dtype=float), vel, direction, idle,
                        scan_time, track_of[s.vector], sub_pos, track_of[j])
+
+
+def _polylines(seg: jobfile.JobSegments, marks: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """``(after_jump, runs)`` of the marks: a jump segment before each, and polyline ids."""
+    after_jump = np.concatenate([[True], np.diff(marks) > 1])
+    return after_jump, mark_runs(seg.starts[marks], seg.ends[marks], breaks=after_jump)
 
 
 def laser_off_gaps(seg: jobfile.JobSegments, marks: np.ndarray, runs: np.ndarray) -> np.ndarray:
@@ -642,7 +647,7 @@ def short_turnarounds(job: jobfile.ScanJob,
     if mi.size < 2:
         return 0, 0, math.inf
     starts, ends = seg.starts[mi], seg.ends[mi]
-    runs = mark_runs(starts, ends, breaks=np.concatenate([[True], np.diff(mi) > 1]))
+    runs = _polylines(seg, mi)[1]
     gaps = laser_off_gaps(seg, mi, runs)
     new = np.asarray(runs)[1:] != np.asarray(runs)[:-1]
     dist = np.hypot(*(starts[1:] - ends[:-1]).T)
