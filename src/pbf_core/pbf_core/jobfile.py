@@ -14,7 +14,8 @@ An interval between two samples that contains a jump gives its power to the mark
 both sides. Table entries that are NaN take the nominal power; powers are quantised to
 ``power_resolution`` (default 0.1 W) and every distinct level becomes one SegmentStyle
 (``ID`` ``p<power>``, e.g. ``p250.3``). Jumps are segments of the zero-power style ``jump``.
-Two velocity profiles are written: ``mark`` (scan speed) and ``jump`` (jump speed).
+Two velocity profiles are written: ``mark`` (scan speed) and ``jump`` (jump speed), both
+with the scanner and laser delays (:data:`DEFAULT_DELAYS` unless given).
 
 Paths: one ``Path`` (Type hatch) holds all hatch vectors in order, with jump segments between
 tracks; each contour is its own ``Path`` (Type contour). Segment IDs are 0-based per path.
@@ -49,9 +50,8 @@ from .scanpath import KIND_CONTOUR, LayerPlan, mark_runs, sample_marks
 
 __all__ = ['SCHEMA_VERSION', 'POWER_RESOLUTION', 'LOOKUP_MODES', 'JUMP_STYLE', 'DELAY_FIELDS',
            'DEFAULT_DELAYS', 'JobFileError', 'Problem', 'VelocityProfile', 'SegmentStyle',
-           'JobPath', 'JobSegments', 'ScanJob',
-           'JobSamples', 'build_job', 'render_job', 'save_job', 'write_job', 'read_job',
-           'job_samples', 'job_summary', 'atomic_write']
+           'JobPath', 'JobSegments', 'ScanJob', 'JobSamples', 'build_job', 'render_job',
+           'save_job', 'write_job', 'read_job', 'job_samples', 'job_summary', 'atomic_write']
 
 SCHEMA_VERSION = '2020-03-23'
 POWER_RESOLUTION = 0.1
