@@ -59,6 +59,27 @@ def test_job_inspect_json_of_own_job(tmp_path):
     assert info['num_samples'] == int(info['mark_length_mm'] / 0.4)
 
 
+def test_plan_delays_and_inspect_turnarounds(tmp_path):
+    res = pbf('plan', '--part', 'prism', '--layers', '0:1', '--jump-delay', '0',
+              '--mark-delay', '0', '--out', str(tmp_path))
+    assert res.returncode == 0, res.stderr
+    assert json.loads((tmp_path / 'plan.json').read_text())['delays_us']['jump_delay'] == 0.0
+    xml = str(tmp_path / 'scan_0.xml')
+    info = json.loads(pbf('job', 'inspect', xml, '--json').stdout)
+    assert info['velocity_profiles']['mark']['jump_delay'] == 0.0
+    assert info['velocity_profiles']['mark']['laser_on_delay'] == 100.0
+    turn = info['turnarounds']
+    # laser on/off delays cancel; the 0.112 mm jumps at 2000 mm/s remain
+    assert turn['count'] == turn['below_plant_resolution'] == 99
+    assert turn['shortest_laser_off_us'] == pytest.approx(55.9, abs=0.1)
+    text = pbf('job', 'inspect', xml).stdout
+    assert 'turnarounds (jumps <= 0.5 mm): 99, shortest laser-off 56 us; 99 below the 300 us' \
+        in text
+    assert 'velocity profile jump: 2000 mm/s, delays [us] laser_on 100' in text
+    one_line_error(pbf('plan', '--part', 'prism', '--layers', '0:1', '--mark-delay', '-1',
+                       '--out', str(tmp_path / 'bad')))
+
+
 def test_job_inspect_third_party_fixture():
     strict = pbf('job', 'inspect', str(FIXTURE), '--strict')
     one_line_error(strict)

@@ -43,6 +43,25 @@ def add_scan_options(p: argparse.ArgumentParser) -> None:
     p.add_argument('--max-power', type=float, default=350.0, help='[W] (350)')
 
 
+def add_delay_options(p: argparse.ArgumentParser) -> None:
+    """Scanner and laser delays of the written jobs (``pbf_core.jobfile.DEFAULT_DELAYS``)."""
+    from pbf_core.jobfile import DEFAULT_DELAYS, DELAY_FIELDS
+    for name in DELAY_FIELDS:
+        p.add_argument('--' + name.replace('_', '-'), type=float, default=DEFAULT_DELAYS[name],
+                       metavar='US', help=f'{name} of the jobs [us] ({DEFAULT_DELAYS[name]:g})')
+
+
+def delays_of(args: argparse.Namespace) -> Dict[str, float]:
+    """The delays given by :func:`add_delay_options`, checked."""
+    from pbf_core.jobfile import DELAY_FIELDS
+    values = {name: getattr(args, name) for name in DELAY_FIELDS}
+    bad = [f'--{k.replace("_", "-")} {v:g}' for k, v in values.items()
+           if not (math.isfinite(v) and v >= 0)]
+    if bad:
+        raise CliError(f'delays must be finite and >= 0 us: {", ".join(bad)}')
+    return values
+
+
 def make_plan_inputs(args: argparse.Namespace):
     """Return (part, ScanParams, grid) for the options, or raise CliError."""
     from pbf_core.geometry import make_part
@@ -84,12 +103,13 @@ def cmd_plan(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     table = np.full(grid.num_voxels, args.nominal_power)
+    delays = delays_of(args)
     layers = []
     for layer in range(lo, hi):
         plan = plan_layer(part, layer, scan, grid)
         job = jobfile.build_job(plan, table, lookup=args.lookup,
                                 nominal_power=args.nominal_power, min_power=args.min_power,
-                                max_power=args.max_power)
+                                max_power=args.max_power, delays=delays)
         sha = jobfile.save_job(job, out / f'scan_{layer}.xml')
         rtc5.write_rtc5(job, out / f'scan_{layer}.rtc5')
         layers.append({'layer': layer, 'num_samples': plan.num_samples, 'sha256': sha,
@@ -98,7 +118,8 @@ def cmd_plan(args: argparse.Namespace) -> int:
               f'hatch {plan.hatch_angle:.0f} deg', file=sys.stderr)
     info = {'part': part.name, 'layer_thickness': part.layer_thickness,
             'grid': grid.to_dict(), 'sample_rate': scan.sample_rate, 'speed': scan.speed,
-            'hatch_spacing': scan.hatch_spacing, 'lookup': args.lookup, 'layers': layers}
+            'hatch_spacing': scan.hatch_spacing, 'lookup': args.lookup, 'delays_us': delays,
+            'layers': layers}
     (out / 'plan.json').write_text(json.dumps(info, indent=1))
     print(str(out))
     return 0
@@ -106,7 +127,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
 def cmd_job_inspect(args: argparse.Namespace) -> int:
     """Print what a job file holds, and its problems."""
-    from pbf_core import jobfile
+    from pbf_core import jobfile, plant
     path = Path(args.file)
     if not path.is_file():
         raise CliError(f'no such job file: {path}')
@@ -116,6 +137,18 @@ def cmd_job_inspect(args: argparse.Namespace) -> int:
     except jobfile.JobFileError as exc:
         raise CliError(str(exc)) from None
     summary = jobfile.job_summary(job, args.sample_rate)
+    summary['velocity_profiles'] = {
+        pid: {'velocity': vp.velocity, **{k: getattr(vp, k) for k in jobfile.DELAY_FIELDS}}
+        for pid, vp in job.velocity_profiles.items()}
+    try:
+        short, turns, shortest = plant.short_turnarounds(job)
+    except ValueError:                  # unknown profiles: already among the problems
+        short, turns, shortest = None, None, None
+    summary['turnarounds'] = {
+        'count': turns, 'below_plant_resolution': short,
+        'shortest_laser_off_us': (shortest * 1e6 if shortest is not None
+                                  and math.isfinite(shortest) else None),
+        'plant_resolution_us': plant.MIN_TURNAROUND_OFF_TIME * 1e6}
     if args.json:
         print(json.dumps(summary, indent=1))
         return 0
@@ -129,6 +162,15 @@ def cmd_job_inspect(args: argparse.Namespace) -> int:
           'power level:')
     for level, length in sorted(summary['power_histogram'].items(), key=lambda kv: kv[0]):
         print(f'    {level:>9} W  {length:10.3f} mm')
+    for pid, vp in summary['velocity_profiles'].items():
+        print(f'  velocity profile {pid}: {vp["velocity"]:g} mm/s, delays [us] '
+              + ', '.join(f'{k.replace("_delay", "")} {vp[k]:g}' for k in jobfile.DELAY_FIELDS))
+    turn = summary['turnarounds']
+    if turn['count']:
+        print(f'  turnarounds (jumps <= {plant.NEIGHBOUR_DISTANCE:g} mm): {turn["count"]}, '
+              f'shortest laser-off {turn["shortest_laser_off_us"]:.0f} us; '
+              f'{turn["below_plant_resolution"]} below the '
+              f'{turn["plant_resolution_us"]:.0f} us the simulated plant resolves')
     print(f'  problems: {len(summary["problems"])}')
     for problem in summary['problems']:
         print(f'    {problem}')
@@ -184,6 +226,7 @@ def add_plan_parser(sub) -> None:
     """Register ``pbf plan``."""
     p = sub.add_parser('plan', help='write job files for a range of layers (no ROS)')
     add_scan_options(p)
+    add_delay_options(p)
     p.add_argument('--layers', required=True, help='A:B, layers A to B-1')
     p.add_argument('--out', required=True, help='output folder')
     p.set_defaults(func=_wrap(cmd_plan))
