@@ -52,7 +52,7 @@ def add_delay_options(p: argparse.ArgumentParser) -> None:
 
 
 def delays_of(args: argparse.Namespace) -> Dict[str, float]:
-    """The delays given by :func:`add_delay_options`, checked."""
+    """Return the delays given by :func:`add_delay_options`, checked."""
     from pbf_core.jobfile import DELAY_FIELDS
     values = {name: getattr(args, name) for name in DELAY_FIELDS}
     bad = [f'--{k.replace("_", "-")} {v:g}' for k, v in values.items()
