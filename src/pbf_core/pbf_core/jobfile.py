@@ -49,9 +49,10 @@ import numpy as np
 from .scanpath import KIND_CONTOUR, LayerPlan, mark_runs, sample_marks
 
 __all__ = ['SCHEMA_VERSION', 'POWER_RESOLUTION', 'LOOKUP_MODES', 'JUMP_STYLE', 'DELAY_FIELDS',
-           'DEFAULT_DELAYS', 'JobFileError', 'Problem', 'VelocityProfile', 'SegmentStyle',
-           'JobPath', 'JobSegments', 'ScanJob', 'JobSamples', 'build_job', 'render_job',
-           'save_job', 'write_job', 'read_job', 'job_samples', 'job_summary', 'atomic_write']
+           'DEFAULT_DELAYS', 'DELAY_HELP', 'JobFileError', 'Problem', 'VelocityProfile',
+           'SegmentStyle', 'JobPath', 'JobSegments', 'ScanJob', 'JobSamples', 'build_job',
+           'render_job', 'save_job', 'write_job', 'read_job', 'job_samples', 'job_summary',
+           'atomic_write']
 
 SCHEMA_VERSION = '2020-03-23'
 POWER_RESOLUTION = 0.1
@@ -107,6 +108,13 @@ DELAY_FIELDS = ('laser_on_delay', 'laser_off_delay', 'jump_delay', 'mark_delay',
                 'polygon_delay')
 """Delay fields of a :class:`VelocityProfile`, in the ALSAM element order."""
 _DELAY_TAGS = ('LaserOnDelay', 'LaserOffDelay', 'JumpDelay', 'MarkDelay', 'PolygonDelay')
+
+DELAY_HELP = {'laser_on_delay': 'LaserOnDelay: laser on after a mark starts',
+              'laser_off_delay': 'LaserOffDelay: laser off after a mark ends',
+              'jump_delay': 'JumpDelay: wait after a jump, laser off',
+              'mark_delay': 'MarkDelay: wait after the last mark of a polyline',
+              'polygon_delay': 'PolygonDelay: wait between chained marks, laser on'}
+"""One line on each delay of :data:`DELAY_FIELDS` (parameter and option help)."""
 
 DEFAULT_DELAYS = {'laser_on_delay': 100.0, 'laser_off_delay': 100.0, 'jump_delay': 200.0,
                   'mark_delay': 100.0, 'polygon_delay': 50.0}

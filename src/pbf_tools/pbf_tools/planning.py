@@ -45,10 +45,10 @@ def add_scan_options(p: argparse.ArgumentParser) -> None:
 
 def add_delay_options(p: argparse.ArgumentParser) -> None:
     """Scanner and laser delays of the written jobs (``pbf_core.jobfile.DEFAULT_DELAYS``)."""
-    from pbf_core.jobfile import DEFAULT_DELAYS, DELAY_FIELDS
+    from pbf_core.jobfile import DEFAULT_DELAYS, DELAY_FIELDS, DELAY_HELP
     for name in DELAY_FIELDS:
         p.add_argument('--' + name.replace('_', '-'), type=float, default=DEFAULT_DELAYS[name],
-                       metavar='US', help=f'{name} of the jobs [us] ({DEFAULT_DELAYS[name]:g})')
+                       metavar='US', help=f'{DELAY_HELP[name]} [us] ({DEFAULT_DELAYS[name]:g})')
 
 
 def delays_of(args: argparse.Namespace) -> Dict[str, float]:
