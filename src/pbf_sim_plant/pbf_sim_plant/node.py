@@ -156,24 +156,34 @@ class SimPlant(Node):
         return job
 
     def wait_for_subscribers(self) -> None:
-        """Wait (bounded) until enough frame and LayerDone subscribers are matched.
+        """Wait (bounded) until the frame and LayerDone subscribers are matched.
 
-        Both: a LayerDone reader matched late misses a layer's LayerDone once the next one
-        has replaced it (depth 1); a bag of the fast test demo once lacked layer 0's.
+        With ``wait_for_subscribers`` > 0, each publisher waits until DDS has matched at
+        least that many subscriptions and every one the ROS graph already lists (the graph
+        can list a subscription before DDS matches it). LayerDone too: a reader matched late
+        misses a layer's LayerDone once the next one has replaced it (depth 1); a bag of the
+        fast test demo lacked layer 0's while the plant counted only the voxelizer and the
+        demo's monitor, not the recorder.
         """
         need = self.values['wait_for_subscribers']
+        if need <= 0:
+            return
         deadline = time.monotonic() + self.values['wait_timeout']
+        pubs = (('frame', self.frame_pub), ('LayerDone', self.done_pub))
 
-        def matched() -> int:
-            return min(self.frame_pub.get_subscription_count(),
-                       self.done_pub.get_subscription_count())
+        def missing() -> list:
+            out = []
+            for name, pub in pubs:
+                want = max(need, self.count_subscribers(pub.topic_name))
+                if pub.get_subscription_count() < want:
+                    out.append(f'{pub.get_subscription_count()} of {want} {name}')
+            return out
 
-        while matched() < need:
+        while missing():
             if time.monotonic() > deadline:
                 self.get_logger().warning(
-                    f'only {self.frame_pub.get_subscription_count()} frame and '
-                    f'{self.done_pub.get_subscription_count()} LayerDone subscribers of '
-                    f'{need} after the wait; running anyway')
+                    f'only {" and ".join(missing())} subscribers matched after the wait; '
+                    'running anyway')
                 return
             time.sleep(0.01)
 
