@@ -51,17 +51,6 @@ def add_delay_options(p: argparse.ArgumentParser) -> None:
                        metavar='US', help=f'{DELAY_HELP[name]} [us] ({DEFAULT_DELAYS[name]:g})')
 
 
-def delays_of(args: argparse.Namespace) -> Dict[str, float]:
-    """Return the delays given by :func:`add_delay_options`, checked."""
-    from pbf_core.jobfile import DELAY_FIELDS
-    values = {name: getattr(args, name) for name in DELAY_FIELDS}
-    bad = [f'--{k.replace("_", "-")} {v:g}' for k, v in values.items()
-           if not (math.isfinite(v) and v >= 0)]
-    if bad:
-        raise CliError(f'delays must be finite and >= 0 us: {", ".join(bad)}')
-    return values
-
-
 def make_plan_inputs(args: argparse.Namespace):
     """Return (part, ScanParams, grid) for the options, or raise CliError."""
     from pbf_core.geometry import make_part
@@ -103,13 +92,17 @@ def cmd_plan(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     table = np.full(grid.num_voxels, args.nominal_power)
-    delays = delays_of(args)
+    delays = {name: getattr(args, name) for name in jobfile.DELAY_FIELDS}
     layers = []
     for layer in range(lo, hi):
         plan = plan_layer(part, layer, scan, grid)
-        job = jobfile.build_job(plan, table, lookup=args.lookup,
-                                nominal_power=args.nominal_power, min_power=args.min_power,
-                                max_power=args.max_power, delays=delays)
+        try:            # build_job checks the delays (finite, >= 0)
+            job = jobfile.build_job(plan, table, lookup=args.lookup,
+                                    nominal_power=args.nominal_power,
+                                    min_power=args.min_power, max_power=args.max_power,
+                                    delays=delays)
+        except ValueError as exc:
+            raise CliError(str(exc)) from None
         sha = jobfile.save_job(job, out / f'scan_{layer}.xml')
         rtc5.write_rtc5(job, out / f'scan_{layer}.rtc5')
         layers.append({'layer': layer, 'num_samples': plan.num_samples, 'sha256': sha,
