@@ -73,8 +73,8 @@ def run_node(params: dict, frames: int, timeout: float):
     from rclpy.context import Context
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.signals import SignalHandlerOptions
-    from pbf_camera import qos
     from pbf_interfaces.msg import LayerDone, LayerJob, MeltPoolFrame
+    from pbf_tools import qos
     from pbf_tools.procs import allocate_domain
 
     lock = allocate_domain()
@@ -101,9 +101,9 @@ def run_node(params: dict, frames: int, timeout: float):
         stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
         recv.append((time.perf_counter(), (now - stamp) * 1e-9))
 
-    node.create_subscription(MeltPoolFrame, 'pbf/melt_pool', on_frame, qos.FRAMES)
-    node.create_subscription(LayerDone, 'pbf/layer_done', dones.append, qos.LATCHED_SUB)
-    pub = node.create_publisher(LayerJob, 'pbf/job', qos.LATCHED)
+    node.create_subscription(MeltPoolFrame, 'pbf/melt_pool', on_frame, qos.STREAM_QOS)
+    node.create_subscription(LayerDone, 'pbf/layer_done', dones.append, qos.LATCHED_SUB_QOS)
+    pub = node.create_publisher(LayerJob, 'pbf/job', qos.LATCHED_QOS)
     try:
         deadline = time.monotonic() + 30.0
         while pub.get_subscription_count() < 1 or node.count_publishers('pbf/melt_pool') < 1:

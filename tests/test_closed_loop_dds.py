@@ -19,11 +19,11 @@ from pbf_core import jobfile
 from pbf_core.voxelize import load_layer_npz
 from pbf_interfaces.msg import LayerDone, LayerJob, MeltPoolFrame, PowerTable, VoxelMap
 from pbf_tools.procs import allocate_domain, ProcessGroup, tail
-from pbf_tools.ros2cli.testing import ros2_cmd
-from pbf_tools.testing import RosHarness
 # The nodes' profiles: depth-10 latched subscriptions (several layers can queue up while
 # this process takes frames), keep-all frames.
-from pbf_voxelizer.qos import FRAMES, LATCHED_SUB
+from pbf_tools.qos import LATCHED_SUB_QOS, STREAM_QOS
+from pbf_tools.ros2cli.testing import ros2_cmd
+from pbf_tools.testing import RosHarness
 import pytest
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
@@ -46,13 +46,13 @@ class Monitor(RosHarness):
                                  ('map', VoxelMap, '/pbf/voxel_map'),
                                  ('table', PowerTable, '/pbf/power_table')):
             self.subs[key] = self.peer.create_subscription(kind, topic, self._taker(key),
-                                                           LATCHED_SUB)
+                                                           LATCHED_SUB_QOS)
         self.frames = {}
 
     def watch_frames(self) -> None:
         """Subscribe to the frames too (a second frame subscriber, as the plant waits for)."""
         self.peer.create_subscription(MeltPoolFrame, '/pbf/melt_pool', self._on_frame,
-                                      FRAMES)
+                                      STREAM_QOS)
 
     def _on_frame(self, msg) -> None:
         self.frames.setdefault(msg.layer, []).append(msg.sample)

@@ -19,13 +19,13 @@ import time
 from typing import Optional
 
 from pbf_interfaces.msg import LayerDone, LayerJob, MeltPoolFrame
+from pbf_tools import qos
 from pbf_tools.conversions import frame_msg
 from pbf_tools.noderun import run_node
 from pbf_tools.params import declare, Param
 from rclpy.node import Node
 from rclpy.time import Time
 
-from . import qos
 from .capture import Capture
 from .framing import Frame, Framer, LayerClosed
 from .sources import FolderSource, FrameSource, OpenCvSource, PylonSource, ROI_MODES, \
@@ -130,13 +130,13 @@ class CameraNode(Node):
             raise
 
     def _setup(self, v: dict) -> None:
-        self.frame_pub = self.create_publisher(MeltPoolFrame, 'pbf/melt_pool', qos.FRAMES)
-        self.done_pub = self.create_publisher(LayerDone, 'pbf/layer_done', qos.LATCHED)
+        self.frame_pub = self.create_publisher(MeltPoolFrame, 'pbf/melt_pool', qos.STREAM_QOS)
+        self.done_pub = self.create_publisher(LayerDone, 'pbf/layer_done', qos.LATCHED_QOS)
         self.framer = Framer(v['frame_timeout'], v['start_timeout'])
         self.capture = Capture(self.source, self.framer, self.publish_frame, self.publish_done,
                                self.log, v['reconnect_initial'], v['reconnect_max'])
         self.add_post_set_parameters_callback(self._on_params_set)
-        self.create_subscription(LayerJob, 'pbf/job', self.on_job, qos.LATCHED_SUB)
+        self.create_subscription(LayerJob, 'pbf/job', self.on_job, qos.LATCHED_SUB_QOS)
         settings = getattr(self.source, 'settings', None)
         self.get_logger().info(f'{self.source.describe()}'
                                + (f', {settings}' if settings else '')

@@ -27,13 +27,13 @@ from typing import List  # noqa: E402
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
-from pbf_camera import qos  # noqa: E402
 from pbf_core import jobfile, plant  # noqa: E402
 from pbf_core.geometry import make_part  # noqa: E402
 from pbf_core.render import FrameRenderer  # noqa: E402
 from pbf_core.scanpath import part_grid, plan_layer, ScanParams  # noqa: E402
 from pbf_interfaces.msg import LayerDone, LayerJob, MeltPoolFrame  # noqa: E402
 from pbf_interfaces.msg import PowerTable, VoxelMap  # noqa: E402
+from pbf_tools import qos  # noqa: E402
 from pbf_tools.conversions import grid_to_msg  # noqa: E402
 from pbf_tools.testing import private_domain, RosHarness  # noqa: E402
 import pytest  # noqa: E402
@@ -53,15 +53,15 @@ class Ros(RosHarness):
         self.dones: List[LayerDone] = []
         self.maps: List[VoxelMap] = []
         self.tables: List[PowerTable] = []
-        self.job_pub = self.peer.create_publisher(LayerJob, 'pbf/job', qos.LATCHED)
+        self.job_pub = self.peer.create_publisher(LayerJob, 'pbf/job', qos.LATCHED_QOS)
         self.peer.create_subscription(MeltPoolFrame, 'pbf/melt_pool', self.frames.append,
-                                      qos.FRAMES)
+                                      qos.STREAM_QOS)
         self.peer.create_subscription(LayerDone, 'pbf/layer_done', self.dones.append,
-                                      qos.LATCHED_SUB)
+                                      qos.LATCHED_SUB_QOS)
         self.peer.create_subscription(VoxelMap, 'pbf/voxel_map', self.maps.append,
-                                      qos.LATCHED_SUB)
+                                      qos.LATCHED_SUB_QOS)
         self.peer.create_subscription(PowerTable, 'pbf/power_table', self.tables.append,
-                                      qos.LATCHED_SUB)
+                                      qos.LATCHED_SUB_QOS)
 
     def wait_matched(self, camera, frame_subscribers: int, timeout: float = 10.0) -> None:
         """Wait until the camera's frame publisher sees its subscribers and the job reaches it."""

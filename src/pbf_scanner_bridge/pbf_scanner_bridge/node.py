@@ -25,12 +25,11 @@ from pbf_core.grid import VoxelGrid
 from pbf_core.scanpath import part_grid, plan_layer, ScanParams
 from pbf_core.silc import grids_match, safe_table
 from pbf_interfaces.msg import LayerDone, LayerJob, PowerTable
+from pbf_tools import qos
 from pbf_tools.conversions import float32_field, grid_from_msg, grid_to_msg
 from pbf_tools.noderun import run_node
 from pbf_tools.params import declare, Param
 from rclpy.node import Node
-
-from . import qos
 
 
 PARAMS = (
@@ -118,10 +117,10 @@ class ScannerBridge(Node):
         self.next_layer = v['first_layer']
         self._plan = None
         self._timer = None
-        self.pub = self.create_publisher(LayerJob, 'pbf/job', qos.LATCHED)
+        self.pub = self.create_publisher(LayerJob, 'pbf/job', qos.LATCHED_QOS)
         self.create_subscription(PowerTable, 'pbf/power_table', self.on_table,
-                                 qos.LATCHED_SUB)
-        self.create_subscription(LayerDone, 'pbf/layer_done', self.on_done, qos.LATCHED_SUB)
+                                 qos.LATCHED_SUB_QOS)
+        self.create_subscription(LayerDone, 'pbf/layer_done', self.on_done, qos.LATCHED_SUB_QOS)
         self.get_logger().info(
             f'{self.part.name}: layers {v["first_layer"]}..{self.end_layer - 1}, grid '
             f'{self.grid.nx} x {self.grid.ny} voxels of {self.grid.voxel_size} mm, jobs in '

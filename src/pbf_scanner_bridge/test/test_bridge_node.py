@@ -20,8 +20,8 @@ from pbf_core import jobfile
 from pbf_core.grid import VoxelGrid
 from pbf_core.scanpath import plan_layer
 from pbf_interfaces.msg import LayerDone, LayerJob, PowerTable
-from pbf_scanner_bridge import qos
 from pbf_scanner_bridge.node import ScannerBridge
+from pbf_tools import qos
 from pbf_tools.conversions import power_table_msg, to_float32_array
 from pbf_tools.testing import LogRecorder, private_domain, record_log, RosHarness
 import pytest
@@ -37,9 +37,10 @@ class Ros(RosHarness):
     def __init__(self, domain_id: int) -> None:
         super().__init__(domain_id, 'bridge_test_peer', spin_timeout=20.0)
         self.jobs = []
-        self.table_pub = self.peer.create_publisher(PowerTable, 'pbf/power_table', qos.LATCHED)
-        self.done_pub = self.peer.create_publisher(LayerDone, 'pbf/layer_done', qos.LATCHED)
-        self.peer.create_subscription(LayerJob, 'pbf/job', self.jobs.append, qos.LATCHED_SUB)
+        self.table_pub = self.peer.create_publisher(PowerTable, 'pbf/power_table',
+                                                    qos.LATCHED_QOS)
+        self.done_pub = self.peer.create_publisher(LayerDone, 'pbf/layer_done', qos.LATCHED_QOS)
+        self.peer.create_subscription(LayerJob, 'pbf/job', self.jobs.append, qos.LATCHED_SUB_QOS)
 
     def job(self, layer: int, timeout: float = 20.0) -> LayerJob:
         """Return the LayerJob of ``layer`` (waiting for it, bounded)."""
@@ -278,7 +279,7 @@ def test_first_job_waits_for_its_subscribers(ros, tmp_path):
     assert not ros.spin_until(lambda: bool(ros.jobs), timeout=1.5)
     assert not (tmp_path / 'scan_0.xml').exists() and bridge.next_layer == 0
     late = []
-    ros.peer.create_subscription(LayerJob, 'pbf/job', late.append, qos.LATCHED_SUB)
+    ros.peer.create_subscription(LayerJob, 'pbf/job', late.append, qos.LATCHED_SUB_QOS)
     assert ros.job(0).layer == 0
     assert ros.spin_until(lambda: bool(late))
     assert (tmp_path / 'scan_0.xml').is_file() and not log.find('warning', 'starting anyway')

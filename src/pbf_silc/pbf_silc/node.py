@@ -15,12 +15,11 @@ import numpy as np
 from pbf_core import metrics
 from pbf_core.silc import SilcConfig, SilcController
 from pbf_interfaces.msg import PowerTable, VoxelMap
+from pbf_tools import qos
 from pbf_tools.conversions import float32_field, grid_from_msg, power_table_msg
 from pbf_tools.noderun import run_node
 from pbf_tools.params import declare, Param
 from rclpy.node import Node
-
-from . import qos
 
 
 def _reference_check(value: str) -> Optional[str]:
@@ -84,9 +83,9 @@ class SilcNode(Node):
         if self.output_dir is not None:
             self.output_dir.mkdir(parents=True, exist_ok=True)
         self.controller = SilcController.resume(self.state_dir, self.config)
-        self.pub = self.create_publisher(PowerTable, 'pbf/power_table', qos.LATCHED)
+        self.pub = self.create_publisher(PowerTable, 'pbf/power_table', qos.LATCHED_QOS)
         self.sub = self.create_subscription(VoxelMap, 'pbf/voxel_map', self.on_map,
-                                            qos.LATCHED_SUB)
+                                            qos.LATCHED_SUB_QOS)
         st = self.controller.state
         if st.grid is not None and st.last_layer is not None and st.last_layer >= 0:
             self.get_logger().info(

@@ -18,7 +18,7 @@ import numpy as np
 from pbf_core import metrics
 from pbf_core.grid import VoxelGrid
 from pbf_interfaces.msg import PowerTable, VoxelMap
-from pbf_silc import qos
+from pbf_tools import qos
 from pbf_tools.conversions import voxel_map_msg
 from pbf_tools.procs import allocate_domain, ProcessGroup, tail
 from pbf_tools.ros2cli.testing import ros2_cmd
@@ -60,9 +60,9 @@ class Feeder:
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         self.tables = []
-        self.pub = self.node.create_publisher(VoxelMap, 'pbf/voxel_map', qos.LATCHED)
+        self.pub = self.node.create_publisher(VoxelMap, 'pbf/voxel_map', qos.LATCHED_QOS)
         self.node.create_subscription(PowerTable, 'pbf/power_table', self._on_table,
-                                      qos.LATCHED_SUB)
+                                      qos.LATCHED_SUB_QOS)
 
     def _on_table(self, msg: PowerTable) -> None:
         stamp = msg.header.stamp.sec * 10 ** 9 + msg.header.stamp.nanosec

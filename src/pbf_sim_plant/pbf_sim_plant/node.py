@@ -22,13 +22,12 @@ from pbf_core.geometry import make_part, Part, part_spec_problem
 from pbf_core.render import FrameRenderer, NoiseModel
 from pbf_core.thermal import STEEL
 from pbf_interfaces.msg import LayerDone, LayerJob, MeltPoolFrame
+from pbf_tools import qos
 from pbf_tools.conversions import frame_msg
 from pbf_tools.noderun import run_node
 from pbf_tools.params import declare, Param
 from rclpy.node import Node
 from rclpy.time import Time
-
-from . import qos
 
 MATERIALS = {'steel': STEEL}
 _DEFAULT = plant.PlantConfig()
@@ -157,9 +156,9 @@ class SimPlant(Node):
         self.state = plant.new_build(self.part, self.config)
         self.last_result = None
         self.run_layers = set()
-        self.frame_pub = self.create_publisher(MeltPoolFrame, 'pbf/melt_pool', qos.FRAMES)
-        self.done_pub = self.create_publisher(LayerDone, 'pbf/layer_done', qos.LATCHED)
-        self.create_subscription(LayerJob, 'pbf/job', self.on_job, qos.LATCHED_SUB)
+        self.frame_pub = self.create_publisher(MeltPoolFrame, 'pbf/melt_pool', qos.STREAM_QOS)
+        self.done_pub = self.create_publisher(LayerDone, 'pbf/layer_done', qos.LATCHED_QOS)
+        self.create_subscription(LayerJob, 'pbf/job', self.on_job, qos.LATCHED_SUB_QOS)
         curve = v['absorptivity_curve']
         self.get_logger().info(
             f'{self.part.name}: window {self.state.shape} elements of {v["mesh_size"]} mm x '

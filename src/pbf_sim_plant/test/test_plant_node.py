@@ -19,8 +19,8 @@ from pbf_core import jobfile
 from pbf_core.geometry import make_part
 from pbf_core.scanpath import part_grid, plan_layer, ScanParams
 from pbf_interfaces.msg import LayerDone, LayerJob, MeltPoolFrame
-from pbf_sim_plant import qos
 from pbf_sim_plant.node import SimPlant
+from pbf_tools import qos
 from pbf_tools.conversions import grid_to_msg
 from pbf_tools.testing import private_domain, record_log, RosHarness
 import pytest
@@ -39,13 +39,13 @@ class Harness(RosHarness):
         super().__init__(domain_id, 'plant_test_peer', spin_timeout=30.0)
         self.frames = []
         self.done = []
-        self.job_pub = self.peer.create_publisher(LayerJob, 'pbf/job', qos.LATCHED)
+        self.job_pub = self.peer.create_publisher(LayerJob, 'pbf/job', qos.LATCHED_QOS)
         self.peer.create_subscription(
             MeltPoolFrame, 'pbf/melt_pool',
             lambda m: self.frames.append((m.layer, m.sample, m.image.width, m.image.height)),
-            qos.FRAMES)
+            qos.STREAM_QOS)
         self.peer.create_subscription(LayerDone, 'pbf/layer_done', self.done.append,
-                                      qos.LATCHED_SUB)
+                                      qos.LATCHED_SUB_QOS)
         self.plant = self.node(SimPlant, mesh_size=0.2, window_layers=4,
                                wait_for_subscribers=1, wait_timeout=10.0)
         self.log = record_log(self.plant)

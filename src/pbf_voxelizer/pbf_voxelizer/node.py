@@ -24,13 +24,12 @@ from typing import Any, Dict, List, Mapping, Optional
 from pbf_core import jobfile, meltpool
 from pbf_core.voxelize import job_accumulator, LayerAccumulator, save_layer_npz
 from pbf_interfaces.msg import LayerDone, LayerJob, MeltPoolFrame, VoxelMap
+from pbf_tools import qos
 from pbf_tools.conversions import grid_from_msg, voxel_map_msg
 from pbf_tools.noderun import run_node
 from pbf_tools.params import declare, Param
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
-
-from . import qos
 
 PARAMS = (
     Param('output_dir', 'layers', 'folder of the layer_<l>.npz files', read_only=True),
@@ -75,10 +74,10 @@ class Voxelizer(Node):
         self.num_pending = 0
         self.late = 0
         self.grace_timers = {}
-        self.pub = self.create_publisher(VoxelMap, 'pbf/voxel_map', qos.LATCHED)
-        self.create_subscription(LayerJob, 'pbf/job', self.on_job, qos.LATCHED_SUB)
-        self.create_subscription(MeltPoolFrame, 'pbf/melt_pool', self.on_frame, qos.FRAMES)
-        self.create_subscription(LayerDone, 'pbf/layer_done', self.on_done, qos.LATCHED_SUB)
+        self.pub = self.create_publisher(VoxelMap, 'pbf/voxel_map', qos.LATCHED_QOS)
+        self.create_subscription(LayerJob, 'pbf/job', self.on_job, qos.LATCHED_SUB_QOS)
+        self.create_subscription(MeltPoolFrame, 'pbf/melt_pool', self.on_frame, qos.STREAM_QOS)
+        self.create_subscription(LayerDone, 'pbf/layer_done', self.on_done, qos.LATCHED_SUB_QOS)
 
     # ------------------------------------------------------------------ jobs
 

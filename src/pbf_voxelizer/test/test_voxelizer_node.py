@@ -18,9 +18,9 @@ from pbf_core.geometry import make_part
 from pbf_core.scanpath import part_grid, plan_layer, ScanParams
 from pbf_core.voxelize import load_layer_npz
 from pbf_interfaces.msg import LayerDone, LayerJob, MeltPoolFrame, VoxelMap
+from pbf_tools import qos
 from pbf_tools.conversions import frame_msg, grid_to_msg
 from pbf_tools.testing import private_domain, record_log, RosHarness
-from pbf_voxelizer import qos
 from pbf_voxelizer.node import Voxelizer
 import pytest
 import scipy.sparse as sp
@@ -85,11 +85,12 @@ class Harness(RosHarness):
     def __init__(self, domain_id: int, out: Path, grace_period: float) -> None:
         super().__init__(domain_id, 'voxelizer_test_peer', spin_timeout=30.0)
         self.maps = []
-        self.job_pub = self.peer.create_publisher(LayerJob, 'pbf/job', qos.LATCHED)
-        self.done_pub = self.peer.create_publisher(LayerDone, 'pbf/layer_done', qos.LATCHED)
-        self.frame_pub = self.peer.create_publisher(MeltPoolFrame, 'pbf/melt_pool', qos.FRAMES)
+        self.job_pub = self.peer.create_publisher(LayerJob, 'pbf/job', qos.LATCHED_QOS)
+        self.done_pub = self.peer.create_publisher(LayerDone, 'pbf/layer_done', qos.LATCHED_QOS)
+        self.frame_pub = self.peer.create_publisher(MeltPoolFrame, 'pbf/melt_pool',
+                                                    qos.STREAM_QOS)
         self.peer.create_subscription(VoxelMap, 'pbf/voxel_map', self.maps.append,
-                                      qos.LATCHED_SUB)
+                                      qos.LATCHED_SUB_QOS)
         self.out = out
         self.vox = self.node(Voxelizer, output_dir=str(out), grace_period=grace_period)
         self.log = record_log(self.vox)
