@@ -14,7 +14,7 @@ import subprocess
 import sys
 
 import numpy as np
-from pbf_core import metrics, voxelize
+from pbf_core import run_files, run_summary, voxelize
 from pbf_tools import bag
 import pytest
 
@@ -80,7 +80,7 @@ def test_run_directory_is_complete(prism_run):
         assert (run_dir / 'jobs' / f'scan_{layer}.rtc5').is_file()
         assert (run_dir / 'layers' / f'layer_{layer}.npz').is_file()
     # SILC wrote the tables for layers 1..4 (the one for layer 4 is the build's next table).
-    assert [k for k, _ in metrics.list_power_npz(run_dir / 'layers')] == [1, 2, 3, 4]
+    assert [k for k, _ in run_files.list_power_npz(run_dir / 'layers')] == [1, 2, 3, 4]
     # the processes ran with the run's Fast DDS profiles, and Fast DDS read them
     assert (run_dir / 'config' / 'fastdds_profiles.xml').is_file()
     logs = sorted((run_dir / 'logs').glob('*.log'))
@@ -115,11 +115,11 @@ def test_bag_holds_every_topic_and_frame(prism_run):
 
 def test_summary_agrees_with_maps_in_bag(prism_run):
     run_dir, _ = prism_run
-    summary = metrics.read_summary(run_dir / 'summary.json')
+    summary = run_summary.read_summary(run_dir / 'summary.json')
     maps = [(m.layer, np.frombuffer(m.values, np.float32), np.frombuffer(m.counts, np.uint32))
             for m in read_maps(run_dir / 'bag')]
     assert len(maps) == 4
-    assert metrics.check_summary_against_maps(summary, maps) <= 1e-4
+    assert run_summary.check_summary_against_maps(summary, maps) <= 1e-4
     # The maps in the bag are the voxelizer's files.
     for layer, values, _ in maps:
         saved = voxelize.load_layer_npz(run_dir / 'layers' / f'layer_{layer}.npz')
@@ -139,7 +139,7 @@ def test_report_pngs_are_not_blank(prism_run):
 
 def test_control_lowers_edge_power(prism_run):
     run_dir, _ = prism_run
-    summary = metrics.read_summary(run_dir / 'summary.json')
+    summary = run_summary.read_summary(run_dir / 'summary.json')
     last = summary['layers'][-1]
     assert last['controlled']
     assert last['u_edge'] < last['u_interior'] <= 250.0 + 1e-6
@@ -157,10 +157,10 @@ def test_replay_notes_a_gain_the_recorded_run_changed(prism_run, tmp_path):
     assert gain_note(run_dir / 'layers', params) == ''
     layers = tmp_path / 'layers'
     shutil.copytree(run_dir / 'layers', layers)
-    last, path = metrics.list_power_npz(layers)[-1]
-    table = metrics.load_power_npz(path)
-    metrics.save_power_npz(path, table.power, last, table.grid, table.nominal_power,
-                           table.min_power, table.max_power, table.reference, gamma=0.25)
+    last, path = run_files.list_power_npz(layers)[-1]
+    table = run_files.load_power_npz(path)
+    run_files.save_power_npz(path, table.power, last, table.grid, table.nominal_power,
+                             table.min_power, table.max_power, table.reference, gamma=0.25)
     note = gain_note(layers, params)
     assert note.startswith('the recorded tables were made with gamma 0.2, 0.25 ')
     assert 'this replay uses 0.2' in note
@@ -196,10 +196,10 @@ def test_offline_loop_gives_the_demos_jobs_maps_and_tables(prism_run, tmp_path):
         assert np.array_equal(a.counts, b.counts)
         assert np.nanmax(np.abs(a.y_s - b.y_s)) <= 1e-6
     for layer in range(1, 5):
-        a = metrics.load_power_npz(run_dir / 'layers' / f'power_{layer}.npz')
-        b = metrics.load_power_npz(offline / 'layers' / f'power_{layer}.npz')
+        a = run_files.load_power_npz(run_dir / 'layers' / f'power_{layer}.npz')
+        b = run_files.load_power_npz(offline / 'layers' / f'power_{layer}.npz')
         assert np.max(np.abs(a.power - b.power)) <= 1e-6
-    assert summary['reference'] == pytest.approx(metrics.read_summary(
+    assert summary['reference'] == pytest.approx(run_summary.read_summary(
         run_dir / 'summary.json')['reference'], abs=1e-9)
 
 
@@ -295,7 +295,7 @@ def test_two_demos_at_once_do_not_cross_talk(tmp_path):
     assert domains[0] != domains[1]
     for k in range(2):
         run_dir = tmp_path / f'run_{k}'
-        summary = metrics.read_summary(run_dir / 'summary.json')
+        summary = run_summary.read_summary(run_dir / 'summary.json')
         assert [(r['samples_received'], r['samples_expected']) for r in summary['layers']] \
             == [(r['samples_expected'], r['samples_expected']) for r in summary['layers']]
         info = bag.bag_info(str(run_dir / 'bag'))
@@ -370,8 +370,8 @@ def test_replay_re_applies_a_gain_changed_during_the_build(tmp_path):
     assert said['set'].stdout.strip() == 'Set parameter successful', said['set']
     # the run's power files say which table the new gain made first (map `first` -> table
     # `first + 1`); the demo paused after two maps, so it is one of the later ones
-    gains = {layer: metrics.load_power_npz(path).gamma
-             for layer, path in metrics.list_power_npz(run_dir / 'layers')}
+    gains = {layer: run_files.load_power_npz(path).gamma
+             for layer, path in run_files.list_power_npz(run_dir / 'layers')}
     first = min(layer for layer, g in gains.items() if g == 0.5) - 1
     assert 1 <= first <= 5 and all(g == 0.2 for k, g in gains.items() if k <= first)
     info = bag.bag_info(str(run_dir / 'bag'))
@@ -437,7 +437,7 @@ def test_demo_builds_a_user_stl_part_and_keeps_a_copy(tmp_path):
     assert params['run']['part'] == str(copy)
     bridge = yaml.safe_load((run_dir / 'config' / 'scanner_bridge.yaml').read_text())
     assert bridge['scanner_bridge']['ros__parameters']['part'] == str(copy)
-    summary = metrics.read_summary(run_dir / 'summary.json')
+    summary = run_summary.read_summary(run_dir / 'summary.json')
     assert [row['layer'] for row in summary['layers']] == [0, 1, 2]
     # the ring's 43 mm^2 is 173 voxels of 0.25 mm^2; boundary voxels with a sample add more
     assert all(170 <= row['n_part'] <= 215 for row in summary['layers'])
@@ -451,7 +451,7 @@ def test_demo_builds_a_user_stl_part_and_keeps_a_copy(tmp_path):
     original.unlink()
     moved = tmp_path / 'moved'
     run_dir.rename(moved)
-    assert metrics.load_run(moved).part is not None
+    assert run_files.load_run(moved).part is not None
     rep = run_pbf(['report', str(moved)], timeout=300, cwd=tmp_path)
     assert rep.returncode == 0, rep.stderr
     assert (moved / 'report' / 'regional_avg.png').is_file()

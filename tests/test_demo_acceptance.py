@@ -17,7 +17,7 @@ import subprocess
 import sys
 
 import numpy as np
-from pbf_core import metrics
+from pbf_core import run_summary
 import pytest
 
 pytestmark = pytest.mark.slow
@@ -28,7 +28,7 @@ def demo(out: Path, *args: str) -> dict:
     res = subprocess.run([sys.executable, '-m', 'pbf_tools.cli', 'demo', *args, '--out',
                           str(out)], capture_output=True, text=True, timeout=1800)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
-    return metrics.read_summary(out / 'summary.json')
+    return run_summary.read_summary(out / 'summary.json')
 
 
 def by_layer(summary: dict) -> dict:
@@ -223,5 +223,5 @@ def test_prism_acceptance_margins_hold_on_other_noise_seeds(seed, tmp_path):
     import yaml
     run_dir = Path(result['run_dirs']['gamma 0.2'])
     assert yaml.safe_load((run_dir / 'params.yaml').read_text())['sim_plant']['seed'] == seed
-    summary = metrics.read_summary(run_dir / 'summary.json')
+    summary = run_summary.read_summary(run_dir / 'summary.json')
     assert [row['layer'] for row in summary['layers']] == list(range(30))

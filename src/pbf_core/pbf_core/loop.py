@@ -32,7 +32,7 @@ from typing import Callable, Dict, List, Mapping, Optional, Tuple, Union
 
 import numpy as np
 
-from . import jobfile, metrics, plant
+from . import jobfile, plant, run_files
 from .geometry import Part
 from .grid import VoxelGrid
 from .render import FrameRenderer
@@ -156,7 +156,7 @@ def run_loop(setup: LoopSetup, out_dir: Optional[Union[str, Path]] = None,
     out_dir : str or Path, optional
         Run directory: ``jobs/scan_<l>.xml``, and in ``layers/`` the voxelizer's
         ``layer_<l>.npz`` and SILC's ``power_<l>.npz``, as a demo writes them, so that
-        ``pbf report`` and :func:`pbf_core.metrics.summarize_run` read it.
+        ``pbf report`` and :func:`pbf_core.run_summary.summarize_run` read it.
     progress : callable, optional
         Called with each :class:`LoopLayer` when it is done.
 
@@ -212,8 +212,8 @@ def run_loop(setup: LoopSetup, out_dir: Optional[Union[str, Path]] = None,
         used = last_good.copy()
         if table is not None:
             if layers_dir is not None:
-                metrics.save_power_npz(
-                    metrics.power_npz_path(layers_dir, table.layer), table.power, table.layer,
+                run_files.save_power_npz(
+                    run_files.power_npz_path(layers_dir, table.layer), table.power, table.layer,
                     table.grid, table.nominal_power, table.min_power, table.max_power,
                     reference=update.reference, gamma=controller.config.gamma)
             received = table.message_power().astype(np.float64)

@@ -9,7 +9,7 @@ paper's law between the layers, the files, and the refusals.
 
 import numpy as np
 
-from pbf_core import jobfile, metrics, plant, voxelize
+from pbf_core import jobfile, plant, run_files, voxelize
 from pbf_core.geometry import prism
 from pbf_core.loop import LoopSetup, run_loop
 from pbf_core.scanpath import part_grid, ScanParams
@@ -74,10 +74,10 @@ def test_run_directory_holds_jobs_maps_and_tables(run):
         assert job.layer_num == row.layer
         saved = voxelize.load_layer_npz(out / 'layers' / f'layer_{row.layer}.npz')
         assert np.array_equal(saved.y_s, row.result.y_s, equal_nan=True)
-        table = metrics.load_power_npz(out / 'layers' / f'power_{row.layer + 1}.npz')
+        table = run_files.load_power_npz(out / 'layers' / f'power_{row.layer + 1}.npz')
         assert table.layer == row.layer + 1
     # the table saved for layer 2 is the one layer 2 ran (no limit bound after the fact)
-    saved = metrics.load_power_npz(out / 'layers' / 'power_2.npz')
+    saved = run_files.load_power_npz(out / 'layers' / 'power_2.npz')
     assert np.max(np.abs(saved.power - layers[2].power)) < 1e-4
 
 

@@ -4,7 +4,7 @@ from dataclasses import replace
 import math
 
 import numpy as np
-from pbf_core import geometry, jobfile, meltpool, metrics, plant, regions, scanpath
+from pbf_core import geometry, jobfile, meltpool, plant, regions, scanpath
 from pbf_core import render as rd
 from pbf_core.thermal import ThermalModel
 import pytest
@@ -169,7 +169,7 @@ def _region_means(part, config, delays=None):
     counts = np.asarray((q != 0).sum(axis=1)).ravel()
     y = np.where(counts > 0, q @ meltpool.area(res.frames), np.nan)
     shape = (plan.grid.ny, plan.grid.nx)
-    masks = metrics.region_masks(counts.reshape(shape) > 0, plan.hatch_angle)
+    masks = regions.region_masks(counts.reshape(shape) > 0, plan.hatch_angle)
     return {k: float(np.nanmean(y.reshape(shape)[masks[k]]))
             for k in ('edge', 'interior', 'short')}
 

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any, Mapping, Optional
 
 import numpy as np
-from pbf_core import metrics
+from pbf_core import run_files
 from pbf_core.silc import SilcConfig, SilcController
 from pbf_interfaces.msg import PowerTable, VoxelMap
 from pbf_tools import qos
@@ -142,8 +142,8 @@ class SilcNode(Node):
         """Write ``power_<layer>.npz`` of a table to ``output_dir`` (if one is set)."""
         if self.output_dir is None or table.grid is None:
             return
-        metrics.save_power_npz(
-            metrics.power_npz_path(self.output_dir, table.layer), table.power, table.layer,
+        run_files.save_power_npz(
+            run_files.power_npz_path(self.output_dir, table.layer), table.power, table.layer,
             table.grid, table.nominal_power, table.min_power, table.max_power,
             reference=reference, gamma=self.config.gamma)
 

@@ -9,7 +9,7 @@ the new gain, and every ``power_<l>.npz`` records the gain that made it, which
 """
 
 import numpy as np
-from pbf_core import metrics
+from pbf_core import run_files
 from pbf_core.grid import VoxelGrid
 from pbf_silc.node import SilcNode
 from pbf_tools.conversions import voxel_map_msg
@@ -59,8 +59,8 @@ def test_a_live_gain_change_is_used_and_recorded(silc):
         msg, y, part = layer_map(layer)
         maps[layer] = (y, part)
         node.on_map(msg)
-    files = {layer: metrics.load_power_npz(path)
-             for layer, path in metrics.list_power_npz(layers)}
+    files = {layer: run_files.load_power_npz(path)
+             for layer, path in run_files.list_power_npz(layers)}
     assert sorted(files) == [1, 2, 3, 4]
     # the table for layer l + 1 comes from map l with the gain live at that map
     assert [files[k].gamma for k in (1, 2, 3, 4)] == [0.2, 0.2, 0.25, 0.25]
@@ -71,6 +71,6 @@ def test_a_live_gain_change_is_used_and_recorded(silc):
         np.testing.assert_allclose(step[part], gamma * (40.0 - y[part]), atol=1e-4)
     # a file written before the gain was kept reads as NaN
     old = layers / 'old.npz'
-    with np.load(metrics.power_npz_path(layers, 1)) as z:
+    with np.load(run_files.power_npz_path(layers, 1)) as z:
         np.savez(old, **{k: z[k] for k in z.files if k != 'gamma'})
-    assert np.isnan(metrics.load_power_npz(old).gamma)
+    assert np.isnan(run_files.load_power_npz(old).gamma)

@@ -15,7 +15,7 @@ import signal
 import time
 
 import numpy as np
-from pbf_core import metrics
+from pbf_core import run_files
 from pbf_core.grid import VoxelGrid
 from pbf_interfaces.msg import PowerTable, VoxelMap
 from pbf_tools import qos
@@ -226,7 +226,7 @@ def test_kill_during_layer(reference, domain, tmp_path, when):
         (run.state_dir / '.silc_state.json.999999.tmp').write_bytes(state.read_bytes()[:40])
         if when == 'state_saved':
             # ... and a crash after the state save but before the table file was written.
-            metrics.power_npz_path(run.root / 'out', 4).unlink(missing_ok=True)
+            run_files.power_npz_path(run.root / 'out', 4).unlink(missing_ok=True)
         t = now_ns()
         run.start()
         # Either the state of layer 3 was saved (the table for 4 is republished) or not (the
@@ -237,7 +237,7 @@ def test_kill_during_layer(reference, domain, tmp_path, when):
             np.testing.assert_array_equal(power, reference[lay], err_msg=f'table {lay}')
         # Every published table is also in output_dir, as published.
         for lay in range(1, LAYERS + 1):
-            saved = metrics.load_power_npz(metrics.power_npz_path(run.root / 'out', lay))
+            saved = run_files.load_power_npz(run_files.power_npz_path(run.root / 'out', lay))
             assert saved.layer == lay
             np.testing.assert_array_equal(saved.power.astype(np.float32), reference[lay],
                                           err_msg=f'power_{lay}.npz')

@@ -222,7 +222,7 @@ def resolve_part(part: str, base: Optional[Path] = None) -> str:
         Folder a relative path is first looked up in (that of the ``--params`` file that
         names it); then the current directory. A file that is in neither but in
         ``base/part/`` is that copy: the ``--params`` file is a run's ``params.yaml`` and
-        the run directory was moved (:func:`pbf_core.metrics.pinned_part`).
+        the run directory was moved (:func:`pbf_core.run_config.pinned_part`).
 
     Returns
     -------
@@ -230,7 +230,7 @@ def resolve_part(part: str, base: Optional[Path] = None) -> str:
         The name, or the absolute path (of the first folder holding it; of ``base``, or the
         current directory, when none does, for the caller's error).
     """
-    from pbf_core.metrics import pinned_part
+    from pbf_core.run_config import pinned_part
     if part in PART_DEFAULTS:
         return part
     path = Path(part).expanduser()
@@ -250,7 +250,7 @@ def pin_part(params: Dict[str, Any], run_dir: Path) -> Dict[str, Any]:
 
     So that the run directory keeps what was built: ``params.yaml`` and every node's file
     name the copy, which a later change or removal of the user's file does not touch (and
-    which :func:`pbf_core.metrics.part_of_params` finds when the run directory has moved).
+    which :func:`pbf_core.run_config.part_of_params` finds when the run directory has moved).
 
     Parameters
     ----------
@@ -264,7 +264,7 @@ def pin_part(params: Dict[str, Any], run_dir: Path) -> Dict[str, Any]:
     dict
         ``params`` itself for a preset part, else a copy naming the STL copy.
     """
-    from pbf_core.metrics import PART_DIR
+    from pbf_core.run_config import PART_DIR
     part = str(params['run']['part'])
     if part in PART_DEFAULTS:
         return params
@@ -428,12 +428,12 @@ def region_errors(msg, reference: Optional[float], hatch_angle: Optional[float] 
         y_d [px]; with it, ``<region>_err`` = (mean - y_d) / y_d.
     hatch_angle : float, optional
         The layer's hatch direction [deg]: adds the short-track region
-        (:func:`pbf_core.metrics.short_track_mask`).
+        (:func:`pbf_core.regions.short_track_mask`).
     corner : float, optional
-        Width of the corner region [voxels] (:func:`pbf_core.metrics.corner_width`): with
-        ``hatch_angle``, adds the corner (:func:`pbf_core.metrics.corner_mask`).
+        Width of the corner region [voxels] (:func:`pbf_core.regions.corner_width`): with
+        ``hatch_angle``, adds the corner (:func:`pbf_core.regions.corner_mask`).
     far : float, optional
-        Far side of the layer's section [voxels] (:func:`pbf_core.metrics.far_side`);
+        Far side of the layer's section [voxels] (:func:`pbf_core.regions.far_side`);
         default from the map.
 
     Returns
@@ -441,13 +441,13 @@ def region_errors(msg, reference: Optional[float], hatch_angle: Optional[float] 
     dict
         ``edge``, ``interior`` (and ``short``, ``corner``) means, NaN for an empty region.
     """
-    from pbf_core import metrics
+    from pbf_core import regions
     values = np.frombuffer(msg.values, dtype=np.float32).astype(float)
     counts = np.frombuffer(msg.counts, dtype=np.uint32)
     shape = (int(msg.grid.ny), int(msg.grid.nx))
     part = ((counts > 0) & np.isfinite(values)).reshape(shape)
     with_corner = hatch_angle is not None and corner is not None
-    masks = metrics.region_masks(part, 0.0 if hatch_angle is None else hatch_angle,
+    masks = regions.region_masks(part, 0.0 if hatch_angle is None else hatch_angle,
                                  corner=corner if with_corner else None, far=far)
     names = ('edge', 'interior') + (('short',) if hatch_angle is not None else ()) + (
         ('corner',) if with_corner else ())
@@ -463,11 +463,11 @@ def region_errors(msg, reference: Optional[float], hatch_angle: Optional[float] 
 
 def latest_reference(layers_dir: Path) -> Optional[float]:
     """Return y_d from the newest power table file the SILC node wrote, if known."""
-    from pbf_core import metrics
-    files = metrics.list_power_npz(layers_dir)
+    from pbf_core import run_files
+    files = run_files.list_power_npz(layers_dir)
     if not files:
         return None
-    ref = metrics.load_power_npz(files[-1][1]).reference
+    ref = run_files.load_power_npz(files[-1][1]).reference
     return None if ref is None or not math.isfinite(ref) else float(ref)
 
 
@@ -572,7 +572,7 @@ def run_demo(params: Dict[str, Any], run_dir: Path, out=sys.stdout) -> int:
             print(f'pbf demo: from another shell: export ROS_DOMAIN_ID={domain.domain_id} '
                   'ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST (then e.g. ros2 param set /silc '
                   'gamma 0.25)', file=out)
-            from pbf_core.metrics import plant_description
+            from pbf_core.run_config import plant_description
             print(f'pbf demo: plant {plant_description(params)}', file=out, flush=True)
             monitor = Monitor(domain.domain_id, run_dir / 'layers')
             group.start('recorder',
@@ -659,7 +659,7 @@ def progress_line(msg, num_layers: int, elapsed: float, reference: Optional[floa
         The layer's hatch direction [deg]; with it the short-track region is shown too.
     corner, far : float, optional
         Width and far side of the corner region [voxels]
-        (:func:`pbf_core.metrics.corner_mask`); with ``corner`` and ``hatch_angle`` the
+        (:func:`pbf_core.regions.corner_mask`); with ``corner`` and ``hatch_angle`` the
         corner is shown too.
 
     Returns
@@ -692,12 +692,12 @@ def follow(monitor: Monitor, group: ProcessGroup, num_layers: int, layer_timeout
            t0: float, interrupted: Dict[str, bool], out,
            params: Optional[Dict[str, Any]] = None) -> int:
     """Follow the build until the table for ``num_layers`` is out; print progress."""
-    from pbf_core import metrics
+    from pbf_core import regions, run_config
 
     from .conversions import grid_from_msg
     last_event = time.monotonic()
     reference = None
-    part = metrics.part_of_params(params or {})
+    part = run_config.part_of_params(params or {})
     while True:
         monitor.spin(0.2)
         check_alive(group)
@@ -709,9 +709,9 @@ def follow(monitor: Monitor, group: ProcessGroup, num_layers: int, layer_timeout
             last_event = time.monotonic()
             reference = latest_reference(monitor.layers_dir) or reference
             msg = monitor.maps[layer]
-            angle = metrics.hatch_angle_of_layer(params or {}, layer)
-            width = metrics.corner_width(params or {}, float(msg.grid.voxel_size))
-            far = metrics.layer_far_side(part, layer, angle, grid_from_msg(msg.grid))
+            angle = run_config.hatch_angle_of_layer(params or {}, layer)
+            width = run_config.corner_width_of(params or {}, float(msg.grid.voxel_size))
+            far = regions.layer_far_side(part, layer, angle, grid_from_msg(msg.grid))
             print(progress_line(msg, num_layers, time.monotonic() - t0, reference, angle,
                                 width, far), file=out, flush=True)
         if (num_layers - 1) in monitor.maps and num_layers in monitor.tables:
@@ -729,10 +729,10 @@ def finish_run(run_dir: Path, out) -> None:
         print('pbf demo: no layer finished, no report', file=out)
         return
     try:
-        from pbf_core import metrics
+        from pbf_core import run_summary
 
         from . import report
-        metrics.write_summary(run_dir)
+        run_summary.write_summary(run_dir)
         index = report.render_report(run_dir)
         print(f'pbf demo: report {index}', file=out)
     except Exception as exc:  # noqa: B902 - a failed report must not hide the run

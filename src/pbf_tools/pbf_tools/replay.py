@@ -340,14 +340,14 @@ def gain_note(layers_dir: Path, params: Dict[str, Any]) -> str:
     str
         One sentence, or '' when the gains agree (or none is recorded).
     """
-    from pbf_core import metrics
+    from pbf_core import run_files
     from pbf_silc.node import PARAMS
 
     default = next(p.default for p in PARAMS if p.name == 'gamma')
     used = (params.get('silc') or {}).get('gamma', default)
     recorded = []
-    for _, path in metrics.list_power_npz(layers_dir) if layers_dir.is_dir() else []:
-        gamma = metrics.load_power_npz(path).gamma
+    for _, path in run_files.list_power_npz(layers_dir) if layers_dir.is_dir() else []:
+        gamma = run_files.load_power_npz(path).gamma
         if math.isfinite(gamma) and gamma not in recorded:
             recorded.append(gamma)
     if not recorded or recorded == [used]:

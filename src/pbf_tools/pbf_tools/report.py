@@ -1,7 +1,7 @@
 """Report of a run directory: the figures of the paper's Section V and ``summary.json``.
 
 ``pbf report RUN_DIR [--compare OTHER_RUN_DIR] [--layers 0,9,19]`` writes
-``RUN_DIR/summary.json`` (:func:`pbf_core.metrics.write_summary`) and
+``RUN_DIR/summary.json`` (:func:`pbf_core.run_summary.write_summary`) and
 ``RUN_DIR/report/index.html`` with these PNGs:
 
 ``maps_layer_<l>.png`` (Fig. Result, Fig. Data10)
@@ -21,7 +21,7 @@
     layer average of all outputs and of the edge outputs, this run (red)
     against the compared run (black).
 
-Regions are those of :mod:`pbf_core.metrics`, computed per layer from that
+Regions are those of :mod:`pbf_core.regions`, computed per layer from that
 layer's map. The compared run's errors are measured against *this* run's
 reference, and its totals over *this* run's evaluation window
 (``summary['totals']['window_start']`` to its own last layer), so that both runs
@@ -38,7 +38,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 from matplotlib import colormaps
 from matplotlib.figure import Figure
 import numpy as np
-from pbf_core import metrics
+from pbf_core import regions, run_config, run_files, run_summary
 from pbf_core.voxelize import atomic_write
 
 __all__ = ['REPORT_DIRNAME', 'default_layers', 'render_report', 'main']
@@ -59,9 +59,9 @@ class _Run:
 
     def __init__(self, run_dir: PathLike, reference: Optional[float] = None,
                  window_start: Optional[int] = None) -> None:
-        self.data = metrics.load_run(run_dir)
-        self.summary = metrics.summarize_run(run_dir, reference=reference,
-                                             window_start=window_start)
+        self.data = run_files.load_run(run_dir)
+        self.summary = run_summary.summarize_run(run_dir, reference=reference,
+                                                 window_start=window_start)
         self.by_layer = {e['layer']: e for e in self.summary['layers']}
         start = self.data.control_start
         loop = 'open loop' if start is None else f'closed loop from layer {start}'
@@ -198,7 +198,7 @@ def _regional_figure(runs: List[_Run], prefix: str, ylabel: str, title: str,
     main = runs[-1]
     for run in runs:
         dashed = run is not main
-        for region in metrics.REGIONS:
+        for region in regions.REGIONS:
             key = f'{prefix}_mean' if region == 'all' else f'{prefix}_{region}'
             x, v = run.series(key)
             label = _REGION_LABELS[region] + (f' ({run.short})' if len(runs) > 1 else '')
@@ -209,8 +209,8 @@ def _regional_figure(runs: List[_Run], prefix: str, ylabel: str, title: str,
     if level is not None:
         ax.axhline(level, color='k', linewidth=1.0, label=level_label)
         if band:
-            ax.axhspan(level * (1 - metrics.WITHIN_FRACTION),
-                       level * (1 + metrics.WITHIN_FRACTION), color='k', alpha=0.07,
+            ax.axhspan(level * (1 - run_summary.WITHIN_FRACTION),
+                       level * (1 + run_summary.WITHIN_FRACTION), color='k', alpha=0.07,
                        label='+-10 %')
     _mark_start(ax, main)
     ax.set_xlabel('layer')
@@ -254,7 +254,7 @@ def _gains_of(run: _Run) -> List[float]:
     changed = gamma_changes(run.summary)
     if changed:
         return list(dict.fromkeys(g for g, _, _ in changed))
-    gamma = metrics.silc_gamma(run.data.params)
+    gamma = run_config.silc_gamma(run.data.params)
     return [] if gamma is None else [gamma]
 
 
@@ -272,11 +272,11 @@ def _gain_text(entry: dict, gammas: Sequence[float], unit: str) -> str:
 
 def _gain_figure(run: _Run, unit: str, path: Path) -> Path:
     """Region mean size against region mean power, layer by layer, with the fitted gains."""
-    gains = metrics.region_gains(run.summary)
+    gains = run_summary.region_gains(run.summary)
     gammas = _gains_of(run)
     fig = Figure(figsize=(7.0, 4.2), dpi=_DPI)
     ax = fig.subplots()
-    for region in metrics.REGIONS:
+    for region in regions.REGIONS:
         g = gains[region]
         if not g['layers']:
             continue
@@ -365,7 +365,7 @@ def _key_numbers(runs: List[_Run]) -> List[Tuple[str, str]]:
                      else f"not within 10 % at the last layer ({t['window_end']})")
         rows.append((f'{_REGION_LABELS[region]}: mean within 10 % of y_d from layer '
                      '(and after)', unsettled if settled is None else _fmt(settled)))
-    plant_text = metrics.plant_description(main.data.params)
+    plant_text = run_config.plant_description(main.data.params)
     if plant_text:
         rows.append(('simulated plant', plant_text))
     rows += [('RMS error, all voxels (window)', _fmt(t['rms_error'])),
@@ -379,7 +379,7 @@ def _key_numbers(runs: List[_Run]) -> List[Tuple[str, str]]:
         rows.append(('learning gain changed during the build (ros2 param set)',
                      '; '.join(f'{_fmt(g)} for the tables of layers {a}-{b}'
                                for g, a, b in changed)))
-    gains = metrics.region_gains(main.summary)
+    gains = run_summary.region_gains(main.summary)
     unit = main.data.maps[main.data.layers[0]].unit or 'px'
     for region in ('interior', 'edge', 'short', 'corner'):
         rows.append((f'{_REGION_LABELS[region]}: gain d y / d u seen by SILC',
@@ -424,8 +424,8 @@ def _write_html(path: Path, runs: List[_Run], figures: List[Tuple[str, str]]) ->
              f'part <b>{html.escape(main.summary["part"] or "?")}</b>, '
              f'{len(main.data.layers)} layers with maps. Regions per layer: edge = part '
              f'voxels with a 4-neighbour outside the part; interior = at least '
-             f'{metrics.INTERIOR_DEPTH} voxels from the edge; short tracks = chord along '
-             f'the hatch at most {metrics.SHORT_TRACK_FRACTION:.2g} of the longest. '
+             f'{regions.DEFAULT_DEPTH} voxels from the edge; short tracks = chord along '
+             f'the hatch at most {regions.SHORT_TRACK_FRACTION:.2g} of the longest. '
              f'Error = y_s - y_d.</p>',
              '<h2>Key numbers</h2>', _table(_key_numbers(runs)),
              '<h2>Figures</h2>']
@@ -473,7 +473,7 @@ def render_report(run_dir: PathLike, compare_dir: Optional[PathLike] = None,
         If a run has no layer maps or no grid, or a requested layer has no map.
     """
     main = _Run(run_dir)
-    metrics.write_summary(run_dir, main.summary)
+    run_summary.write_summary(run_dir, main.summary)
     runs = [main]
     if compare_dir is not None:
         runs = [_Run(compare_dir, reference=main.summary['reference'],

@@ -115,9 +115,9 @@ def run_offline(params: Dict[str, Any], run_dir: Path, label: str = '',
     Returns
     -------
     dict
-        :func:`pbf_core.metrics.summarize_run` of the run.
+        :func:`pbf_core.run_summary.summarize_run` of the run.
     """
-    from pbf_core import loop, metrics
+    from pbf_core import loop, run_summary
     if (run_dir / 'layers').exists() and any((run_dir / 'layers').iterdir()):
         raise CliError(f'{run_dir / "layers"} holds files already: choose a new --out')
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -140,8 +140,8 @@ def run_offline(params: Dict[str, Any], run_dir: Path, label: str = '',
         loop.run_loop(setup, run_dir, progress)
     except ValueError as exc:
         raise CliError(f'{label}: {exc}') from None
-    summary = metrics.summarize_run(run_dir, reference=reference)
-    metrics.write_summary(run_dir, summary)
+    summary = run_summary.summarize_run(run_dir, reference=reference)
+    run_summary.write_summary(run_dir, summary)
     return summary
 
 

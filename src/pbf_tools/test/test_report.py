@@ -5,7 +5,7 @@ from pathlib import Path
 
 from matplotlib import image as mpimg
 import numpy as np
-from pbf_core import metrics, regions
+from pbf_core import regions, run_files, run_summary
 from pbf_core.grid import VoxelGrid
 from pbf_core.voxelize import LayerResult, load_layer_npz, save_layer_npz
 from pbf_tools import report
@@ -39,7 +39,7 @@ def make_run(tmp_path: Path, name: str, closed: bool, gammas=None) -> Path:
     (run / 'params.yaml').write_text(yaml.safe_dump(params))
     part = prism_mask()
     edge = regions.edge_mask(part)
-    short = metrics.short_track_mask(part, 90.0)
+    short = regions.short_track_mask(part, 90.0)
     rng = np.random.default_rng(1)
     for layer in range(NUM_LAYERS):
         factor = 0.5 ** max(0, layer - START + 1) if closed else 1.0
@@ -53,9 +53,9 @@ def make_run(tmp_path: Path, name: str, closed: bool, gammas=None) -> Path:
         if closed and layer >= START:
             learned = 10.0 * edge + 15.0 * short
             power = np.where(part, 250.0 - 2.0 * learned * (1 - factor), np.nan)
-            metrics.save_power_npz(metrics.power_npz_path(run / 'layers', layer),
-                                   power.ravel(), layer, GRID, 250.0, 100.0, 300.0, REF,
-                                   gamma=(gammas or {}).get(layer, 0.2))
+            run_files.save_power_npz(run_files.power_npz_path(run / 'layers', layer),
+                                     power.ravel(), layer, GRID, 250.0, 100.0, 300.0, REF,
+                                     gamma=(gammas or {}).get(layer, 0.2))
     return run
 
 
@@ -94,7 +94,7 @@ def test_render_single_run(runs):
     text = index.read_text()
     assert '<table>' in text and 'Key numbers' in text and 'gamma' in text
     # the edge power moved under control: its gain is determined and printed
-    gain = metrics.region_gains(json.loads((closed / 'summary.json').read_text()))['edge']
+    gain = run_summary.region_gains(json.loads((closed / 'summary.json').read_text()))['edge']
     assert gain['gain'] is not None and gain['gain'] > 0
     assert f'{gain["gain"]:.3g} +- ' in text and '1 - gamma gain = ' in text
     # summary.json written beside and consistent with the maps (as from the bag)
@@ -102,7 +102,7 @@ def test_render_single_run(runs):
     maps = [(layer, load_layer_npz(closed / 'layers' / f'layer_{layer}.npz').y_s
              .astype(np.float32), load_layer_npz(closed / 'layers' / f'layer_{layer}.npz')
              .counts) for layer in range(NUM_LAYERS)]
-    assert metrics.check_summary_against_maps(summary, maps) < 1e-4
+    assert run_summary.check_summary_against_maps(summary, maps) < 1e-4
     t = summary['totals']
     assert t['final_u_edge'] < t['final_u_interior']
     assert summary['layers'][0]['y_edge'] > summary['layers'][0]['y_interior'] + 5
@@ -123,9 +123,9 @@ def test_render_compare_and_layers(runs):
     double = mpimg.imread(out / 'maps_layer_5.png')
     assert double.shape[1] > 1.5 * single.shape[1]
     # the compared run's summary uses this run's reference; the closed loop wins on edges
-    s_closed = metrics.summarize_run(closed)
+    s_closed = run_summary.summarize_run(closed)
     window = s_closed['totals']['window_start']
-    s_open = metrics.summarize_run(open_, reference=REF, window_start=window)
+    s_open = run_summary.summarize_run(open_, reference=REF, window_start=window)
     assert s_open['totals']['window_start'] == window == NUM_LAYERS - 1
     assert s_closed['totals']['rms_error_edge'] < 0.5 * s_open['totals']['rms_error_edge']
     assert 'layers 7 to 7' in text
@@ -175,7 +175,7 @@ def test_a_gain_changed_during_the_build_is_shown(runs, tmp_path):
     assert ('learning gain changed during the build (ros2 param set)</th><td>0.2 for the '
             'tables of layers 3-5; 0.3 for the tables of layers 6-7') in text
     # each region's contraction per layer is given for both gains, not params.yaml's alone
-    gain = metrics.region_gains(summary)['edge']['gain']
+    gain = run_summary.region_gains(summary)['edge']['gain']
     assert (f'1 - gamma gain = {1 - 0.2 * gain:.3f} (gamma 0.2) / {1 - 0.3 * gain:.3f} '
             '(gamma 0.3) per layer') in text
     # and the plots against layer mark the first layer built with a table of the new gain

@@ -1,11 +1,14 @@
-"""Tests of pbf_core.metrics on synthetic run directories with hand-computed numbers."""
+"""Tests of the run summary, region masks and power files on synthetic run directories.
+
+The expected numbers are computed by hand from the synthetic maps below.
+"""
 
 import json
 import math
 from pathlib import Path
 
 import numpy as np
-from pbf_core import metrics
+from pbf_core import regions, run_config, run_files, run_summary
 from pbf_core.grid import VoxelGrid
 from pbf_core.voxelize import LayerResult, load_layer_npz, save_layer_npz
 import pytest
@@ -95,54 +98,54 @@ def make_run(tmp_path: Path, name: str = 'run', params=None) -> Path:
     write_layer(run, 3, layer_map(41, 41, 41))
     p2 = np.full(SHAPE, np.nan)
     p2[edge_mask_by_hand()] = 230.0
-    metrics.save_power_npz(metrics.power_npz_path(run / 'layers', 2), p2, 2, GRID,
-                           250.0, 100.0, 300.0, 40.0)
+    run_files.save_power_npz(run_files.power_npz_path(run / 'layers', 2), p2, 2, GRID,
+                             250.0, 100.0, 300.0, 40.0)
     p3 = np.full(SHAPE, 245.0)
     p3[edge_mask_by_hand()] = 220.0
     p3[tail_mask()] = 210.0
-    metrics.save_power_npz(metrics.power_npz_path(run / 'layers', 3), p3, 3, GRID,
-                           250.0, 100.0, 300.0, 40.0)
+    run_files.save_power_npz(run_files.power_npz_path(run / 'layers', 3), p3, 3, GRID,
+                             250.0, 100.0, 300.0, 40.0)
     return run
 
 
 def test_regions_match_hand_masks():
-    masks = metrics.region_masks(part_mask(), 90.0)
+    masks = regions.region_masks(part_mask(), 90.0)
     np.testing.assert_array_equal(masks['edge'], edge_mask_by_hand())
     np.testing.assert_array_equal(masks['interior'], interior_by_hand())
     np.testing.assert_array_equal(masks['short'], tail_mask())
     assert masks['all'].sum() == 84
     assert 'corner' not in masks
-    masks = metrics.region_masks(part_mask(), 90.0, corner=2.0)
+    masks = regions.region_masks(part_mask(), 90.0, corner=2.0)
     np.testing.assert_array_equal(masks['corner'], tail_mask())
 
 
 def test_corner_is_the_band_at_the_far_side_by_hand():
     part = part_mask()
-    assert metrics.corner_width({}, 0.5) == pytest.approx(2.0)
-    assert metrics.corner_width({'scanner_bridge': {'hatch_spacing': 0.05}}, 0.5) == 1.0
+    assert run_config.corner_width_of({}, 0.5) == pytest.approx(2.0)
+    assert run_config.corner_width_of({'scanner_bridge': {'hatch_spacing': 0.05}}, 0.5) == 1.0
     # 3 voxels from x = 13: centres at x >= 10 add column ix 10 (rows 1..8)
-    wide = metrics.corner_mask(part, 90.0, 3.0)
+    wide = regions.corner_mask(part, 90.0, 3.0)
     expected = tail_mask()
     expected[1:9, 10] = True
     np.testing.assert_array_equal(wide, expected)
     # hatch along x: tracks follow along -y, so the far side is the bottom face y = 1
     # (offset -1); centres with offset >= -3 are rows iy 1 and 2
-    bottom = metrics.corner_mask(part, 0.0, 2.0)
+    bottom = regions.corner_mask(part, 0.0, 2.0)
     expected = np.zeros(SHAPE, dtype=bool)
     expected[1:3, 1:11] = True
     np.testing.assert_array_equal(bottom, expected)
     # a far side given (from the part's geometry) moves the band: x = 12 adds column ix 10
-    given = metrics.corner_mask(part, 90.0, 2.0, far=12.0)
+    given = regions.corner_mask(part, 90.0, 2.0, far=12.0)
     assert set(np.nonzero(given.any(axis=0))[0]) == {10, 11, 12}
-    assert not metrics.corner_mask(np.zeros(SHAPE, dtype=bool), 90.0, 2.0).any()
+    assert not regions.corner_mask(np.zeros(SHAPE, dtype=bool), 90.0, 2.0).any()
     for bad in (0.0, -1.0, math.nan):
         with pytest.raises(ValueError, match='corner width'):
-            metrics.corner_mask(part, 90.0, bad)
+            regions.corner_mask(part, 90.0, bad)
 
 
 def test_default_hatch_spacing_is_the_planners():
     from pbf_core.scanpath import ScanParams
-    assert metrics.DEFAULT_HATCH_SPACING == ScanParams().hatch_spacing
+    assert run_config.DEFAULT_HATCH_SPACING == ScanParams().hatch_spacing
 
 
 def _last_track_voxels(plan, tracks=10):
@@ -165,13 +168,13 @@ def test_corner_is_the_plans_last_ten_tracks():
     # exactly the voxels of the last ten tracks (x from 9.05 to 9.95 mm).
     from pbf_core import geometry, scanpath
     params = scanpath.ScanParams(voxel_size=0.5)
-    width = metrics.corner_width({}, 0.5)
+    width = run_config.corner_width_of({}, 0.5)
     prism = geometry.prism()
     plan = scanpath.plan_layer(prism, 0, params)
     part, truth, _ = _last_track_voxels(plan)
-    far = metrics.far_side(prism.section(0), 90.0, plan.grid)
+    far = regions.far_side(prism.section(0), 90.0, plan.grid)
     assert far == pytest.approx((10.0 + 1.0) / 0.5)
-    corner = metrics.corner_mask(part, 90.0, width, far)
+    corner = regions.corner_mask(part, 90.0, width, far)
     np.testing.assert_array_equal(corner, truth)
     assert corner.sum() == 4
     # The half ellipsoid's rotated layers: the band agrees with the majority rule but for
@@ -183,8 +186,8 @@ def test_corner_is_the_plans_last_ten_tracks():
         plan = scanpath.plan_layer(ell, layer, params)
         part, truth, _ = _last_track_voxels(plan)
         _, _, touched = _last_track_voxels(plan, tracks=12)
-        far = metrics.far_side(ell.section(layer), plan.hatch_angle, plan.grid)
-        corner = metrics.corner_mask(part, plan.hatch_angle, width, far)
+        far = regions.far_side(ell.section(layer), plan.hatch_angle, plan.grid)
+        corner = regions.corner_mask(part, plan.hatch_angle, width, far)
         assert not (corner & ~touched).any(), layer
         wrong += int((corner != truth).sum())
         total += int(truth.sum())
@@ -192,22 +195,22 @@ def test_corner_is_the_plans_last_ten_tracks():
 
 
 def test_track_lengths_axis_aligned_and_prism_last_third():
-    lengths = metrics.track_lengths(part_mask(), 90.0)
+    lengths = regions.track_lengths(part_mask(), 90.0)
     assert lengths[2, 3] == 8 and lengths[4, 11] == 2 and math.isnan(lengths[0, 0])
-    lengths = metrics.track_lengths(part_mask(), 0.0)
+    lengths = regions.track_lengths(part_mask(), 0.0)
     assert lengths[4, 5] == 12 and lengths[1, 5] == 10
     # Prism-like triangle: column ix has height 9 - ix; chords <= 9 / 3 are the last
     # three columns, i.e. the last third of the x-extent (towards the apex).
     tri = np.zeros((9, 9), dtype=bool)
     for ix in range(9):
         tri[:9 - ix, ix] = True
-    short = metrics.short_track_mask(tri, 90.0)
+    short = regions.short_track_mask(tri, 90.0)
     assert set(np.nonzero(short.any(axis=0))[0]) == {6, 7, 8}
     assert short[:, 6:].sum() == tri[:, 6:].sum()
     # Diagonal tracks through a 5 x 5 square: the centre's chord is about 5 sqrt(2) voxel
     # lengths (7 unit steps), the corners off the diagonal have 1.
     sq = np.ones((5, 5), dtype=bool)
-    d = metrics.track_lengths(sq, 45.0)
+    d = regions.track_lengths(sq, 45.0)
     assert d[2, 2] == 7 and d[0, 4] == 1 and d[4, 0] == 1
 
 
@@ -216,8 +219,8 @@ def test_layer_metrics_hand_computed():
     counts = np.where(part_mask(), 3, 0)
     power = np.full(SHAPE, 250.0)
     power[edge_mask_by_hand()] = 230.0
-    m = metrics.layer_metrics(y.ravel(), counts.ravel(), SHAPE, 90.0, 40.0, power.ravel(),
-                              corner=2.0)
+    m = run_summary.layer_metrics(y.ravel(), counts.ravel(), SHAPE, 90.0, 40.0, power.ravel(),
+                                  corner=2.0)
     assert (m['n_part'], m['n_edge'], m['n_interior'], m['n_short']) == (84, 34, 10, 4)
     assert m['n_corner'] == 4 and m['y_corner'] == pytest.approx(70.0)
     assert m['u_corner'] == pytest.approx(230.0)   # the tail voxels are edge voxels
@@ -234,34 +237,34 @@ def test_layer_metrics_hand_computed():
     assert m['u_mean'] == pytest.approx((34 * 230 + 50 * 250) / 84)
     assert m['u_edge'] == pytest.approx(230.0)
     assert m['u_interior'] == pytest.approx(250.0)
-    no_ref = metrics.layer_metrics(y.ravel(), counts.ravel(), SHAPE, 90.0, None)
+    no_ref = run_summary.layer_metrics(y.ravel(), counts.ravel(), SHAPE, 90.0, None)
     assert math.isnan(no_ref['rms_error']) and 'u_mean' not in no_ref
     assert 'n_corner' not in no_ref            # no corner width given
     with pytest.raises(ValueError, match='grid needs'):
-        metrics.layer_metrics(y.ravel()[:-1], counts.ravel(), SHAPE, 90.0, 40.0)
+        run_summary.layer_metrics(y.ravel()[:-1], counts.ravel(), SHAPE, 90.0, 40.0)
 
 
 def test_power_npz_roundtrip(tmp_path):
     p = np.full(GRID.num_voxels, np.nan)
     p[3] = 200.0
-    path = metrics.save_power_npz(tmp_path / 'layers' / 'power_7.npz', p, 7, GRID,
-                                  250.0, 100.0, 300.0, None)
+    path = run_files.save_power_npz(tmp_path / 'layers' / 'power_7.npz', p, 7, GRID,
+                                    250.0, 100.0, 300.0, None)
     assert path.exists() and sorted(x.name for x in path.parent.iterdir()) == ['power_7.npz']
-    pf = metrics.load_power_npz(path)
+    pf = run_files.load_power_npz(path)
     assert pf.layer == 7 and pf.grid.same_as(GRID) and math.isnan(pf.reference)
     assert (pf.nominal_power, pf.min_power, pf.max_power) == (250.0, 100.0, 300.0)
     np.testing.assert_array_equal(np.isnan(pf.power), np.isnan(p))
     assert pf.filled()[3] == 200.0 and pf.filled()[0] == 250.0
-    assert metrics.list_power_npz(tmp_path / 'layers') == [(7, path)]
-    metrics.save_power_npz(tmp_path / 'g.npz', [1.0, 2.0], 0, None, 1, 0, 2)
-    assert metrics.load_power_npz(tmp_path / 'g.npz').grid is None
+    assert run_files.list_power_npz(tmp_path / 'layers') == [(7, path)]
+    run_files.save_power_npz(tmp_path / 'g.npz', [1.0, 2.0], 0, None, 1, 0, 2)
+    assert run_files.load_power_npz(tmp_path / 'g.npz').grid is None
     with pytest.raises(ValueError, match='voxels'):
-        metrics.save_power_npz(tmp_path / 'bad.npz', [1.0], 0, GRID, 1, 0, 2)
+        run_files.save_power_npz(tmp_path / 'bad.npz', [1.0], 0, GRID, 1, 0, 2)
 
 
 def test_summarize_run(tmp_path):
     run = make_run(tmp_path)
-    s = metrics.summarize_run(run)
+    s = run_summary.summarize_run(run)
     assert s['reference'] == 40.0 and s['reference_source'] == 'power tables'
     assert s['control_start'] == 2 and s['nominal_power'] == 250.0
     assert [e['layer'] for e in s['layers']] == [0, 1, 2, 3]
@@ -287,7 +290,7 @@ def test_summarize_run(tmp_path):
     assert t['mean_abs_edge_error'] == pytest.approx(1.0)
     assert t['final_u_edge'] < t['final_u_interior']
     # a wider window, and an explicit reference
-    s2 = metrics.summarize_run(run, reference=41.0, window_start=2)
+    s2 = run_summary.summarize_run(run, reference=41.0, window_start=2)
     assert s2['reference_source'] == 'given' and s2['layers'][3]['rms_error'] == 0.0
     assert s2['totals']['mean_abs_edge_error'] == pytest.approx(
         (abs((30 * 43 + 4 * 50) / 34 - 41)) / 2)
@@ -299,7 +302,7 @@ def test_reference_fallbacks(tmp_path):
     run = make_run(tmp_path, params=params)
     for p in (run / 'layers').glob('power_*.npz'):
         p.unlink()
-    s = metrics.summarize_run(run)
+    s = run_summary.summarize_run(run)
     # auto: median of the interior of layer 1 (control_start - 1) = 40
     assert s['reference'] == 40.0 and s['reference_source'].startswith('auto')
     assert s['layers'][3]['u_mean'] == 250.0
@@ -307,14 +310,14 @@ def test_reference_fallbacks(tmp_path):
     # interior is 40; the last layer's is 41)
     (run / 'params.yaml').write_text(yaml.safe_dump({'run': {'open_loop': True,
                                                              'control_start': 1}}))
-    s = metrics.summarize_run(run)
+    s = run_summary.summarize_run(run)
     assert s['reference'] == 40.0 and s['reference_source'].endswith('layer 0')
     assert s['control_start'] is None
     (run / 'params.yaml').write_text(yaml.safe_dump({'run': {'open_loop': True}}))
-    assert metrics.summarize_run(run)['reference'] == 41.0
+    assert run_summary.summarize_run(run)['reference'] == 41.0
     (run / 'params.yaml').write_text(yaml.safe_dump({'reference': 42.5, 'open_loop': True,
                                                      'control_start': 2}))
-    s = metrics.summarize_run(run)
+    s = run_summary.summarize_run(run)
     assert s['reference'] == 42.5 and s['control_start'] is None
     assert s['nominal_power'] is None and s['layers'][0]['u_mean'] is None
     assert s['totals']['window_start'] == 0
@@ -326,63 +329,63 @@ def test_write_summary_is_strict_json(tmp_path):
     y = np.full(SHAPE, np.nan)
     y[1:9, 1:11] = 40.0
     write_layer(run, 4, y)
-    path = metrics.write_summary(run)
+    path = run_summary.write_summary(run)
     assert path == run / 'summary.json'
     text = path.read_text()
     assert 'NaN' not in text and 'Infinity' not in text
     data = json.loads(text)
     assert data['layers'][4]['n_short'] == 0 and data['layers'][4]['y_short'] is None
-    assert data == metrics.read_summary(run)
+    assert data == run_summary.read_summary(run)
     assert not [p for p in run.iterdir() if p.name.endswith('.tmp')]
 
 
 def test_check_summary_against_maps(tmp_path):
     run = make_run(tmp_path)
-    summary = json.loads(metrics.write_summary(run).read_text())
+    summary = json.loads(run_summary.write_summary(run).read_text())
     maps = []
     for layer in range(4):
         r = load_layer_npz(run / 'layers' / f'layer_{layer}.npz')
         maps.append((layer, r.y_s.astype(np.float32), r.counts))
-    assert metrics.check_summary_against_maps(summary, maps) < 1e-4
+    assert run_summary.check_summary_against_maps(summary, maps) < 1e-4
     bad = list(maps)
     vals = bad[1][1].copy()
     vals[np.nonzero(np.isfinite(vals))[0][0]] += 8.4
     bad[1] = (1, vals, bad[1][2])
     # voxel (1, 1) is an edge voxel: the edge mean moves by 8.4 / 34
-    assert metrics.check_summary_against_maps(summary, bad) >= 8.4 / 34 - 1e-6
-    assert metrics.check_summary_against_maps(summary, maps[:3]) == math.inf
+    assert run_summary.check_summary_against_maps(summary, bad) >= 8.4 / 34 - 1e-6
+    assert run_summary.check_summary_against_maps(summary, maps[:3]) == math.inf
     # the corner is recomputed with the summary's far side: x = 12 voxels widens it from
     # the 4 tail voxels (70) by column ix 10 (6 edge voxels at 50, 2 at 40), so its mean
     # is 55 instead of the summary's 70
     summary['layers'][0]['corner_far_side'] = 12.0
-    assert metrics.check_summary_against_maps(summary, maps) == pytest.approx(15.0)
+    assert run_summary.check_summary_against_maps(summary, maps) == pytest.approx(15.0)
     # a summary without the corner (version 1) is checked on the other regions
     del summary['regions']['corner_width_voxels']
     for entry in summary['layers']:
         for key in [k for k in entry if 'corner' in k]:
             del entry[key]
-    assert metrics.check_summary_against_maps(summary, maps) < 1e-4
-    assert metrics.check_summary_against_maps(summary, maps + [(9, vals, maps[0][2])]) \
+    assert run_summary.check_summary_against_maps(summary, maps) < 1e-4
+    assert run_summary.check_summary_against_maps(summary, maps + [(9, vals, maps[0][2])]) \
         == math.inf
 
 
 def test_hatch_angle_and_params(tmp_path):
-    assert metrics.hatch_angle_of_layer({'part': 'half_ellipsoid'}, 2) == pytest.approx(134.0)
-    assert metrics.hatch_angle_of_layer({'part': 'prism'}, 5) == 90.0
+    assert run_config.hatch_angle_of_layer({'part': 'half_ellipsoid'}, 2) == pytest.approx(134.0)
+    assert run_config.hatch_angle_of_layer({'part': 'prism'}, 5) == 90.0
     nested = {'scan': {'hatch_angle': 10, 'layer_rotation': 67}}
-    assert metrics.hatch_angle_of_layer(nested, 3) == pytest.approx(31.0)
-    assert metrics.hatch_angle_of_layer({}, 3) == 0.0
+    assert run_config.hatch_angle_of_layer(nested, 3) == pytest.approx(31.0)
+    assert run_config.hatch_angle_of_layer({}, 3) == 0.0
     (tmp_path / 'params.yaml').write_text('- not a mapping\n')
-    assert metrics.read_params(tmp_path) == {}
-    assert metrics.read_params(tmp_path / 'missing') == {}
+    assert run_config.read_params(tmp_path) == {}
+    assert run_config.read_params(tmp_path / 'missing') == {}
 
 
 def test_bad_run_dirs(tmp_path):
     with pytest.raises(FileNotFoundError, match='does not exist'):
-        metrics.summarize_run(tmp_path / 'nope')
+        run_summary.summarize_run(tmp_path / 'nope')
     (tmp_path / 'empty').mkdir()
     with pytest.raises(ValueError, match='no layer maps'):
-        metrics.summarize_run(tmp_path / 'empty')
+        run_summary.summarize_run(tmp_path / 'empty')
 
 
 def _gain_summary():
@@ -402,7 +405,7 @@ def _gain_summary():
 
 
 def test_region_gains_recover_the_slope():
-    gains = metrics.region_gains(_gain_summary())
+    gains = run_summary.region_gains(_gain_summary())
     edge = gains['edge']
     assert edge['layers'] == 11 and edge['power_range'] == 20.0      # layers 9-19
     assert edge['first_layer'] == 9 and edge['powers'][0] == 250.0 and len(edge['sizes']) == 11
@@ -421,26 +424,26 @@ def test_region_gains_recover_the_slope():
     # a region that changes (the half ellipsoid's sections): no line through its points
     changing = _gain_summary()
     changing['layers'][15]['n_edge'] = 31
-    assert metrics.region_gains(changing)['edge']['reason'] == (
+    assert run_summary.region_gains(changing)['edge']['reason'] == (
         'the region changes from layer to layer')
     # from layer 15 on: 5 points, still the same slope
-    late = metrics.region_gains(_gain_summary(), first_layer=15)['edge']
+    late = run_summary.region_gains(_gain_summary(), first_layer=15)['edge']
     assert late['layers'] == 5 and late['gain'] == pytest.approx(0.5, abs=0.03)
     # a smaller spread than min_power_range gives no gain
-    assert metrics.region_gains(_gain_summary(), min_power_range=25.0)['edge']['gain'] is None
-    assert metrics.silc_gamma({'silc': {'gamma': 0.25}}) == 0.25
-    assert metrics.silc_gamma({'silc': {}}) is None
+    assert run_summary.region_gains(_gain_summary(), min_power_range=25.0)['edge']['gain'] is None
+    assert run_config.silc_gamma({'silc': {'gamma': 0.25}}) == 0.25
+    assert run_config.silc_gamma({'silc': {}}) is None
 
 
 def test_plant_description_names_the_simulated_plant():
     from pbf_core import plant
     default = plant.format_absorptivity_curve(plant.PAPER_MACHINE_CURVE)
-    calibrated = metrics.plant_description({'sim_plant': {'absorptivity_curve': default}})
+    calibrated = run_config.plant_description({'sim_plant': {'absorptivity_curve': default}})
     assert "paper's machine" in calibrated
     # runs from before the calibration had no curve: the constant absorptivity
     for sim in ({}, {'absorptivity_curve': ''}):
-        assert metrics.plant_description({'sim_plant': sim}).startswith('bare conduction')
-    other = metrics.plant_description({'sim_plant': {'absorptivity_curve': '150:0.3,350:0.4'}})
+        assert run_config.plant_description({'sim_plant': sim}).startswith('bare conduction')
+    other = run_config.plant_description({'sim_plant': {'absorptivity_curve': '150:0.3,350:0.4'}})
     assert other.startswith('absorptivity curve 150:0.3,350:0.4 (not the default')
-    assert 'unreadable' in metrics.plant_description({'sim_plant': {'absorptivity_curve': 'x'}})
-    assert metrics.plant_description({'gamma': 0.2}) is None     # not a simulated run
+    assert 'unreadable' in run_config.plant_description({'sim_plant': {'absorptivity_curve': 'x'}})
+    assert run_config.plant_description({'gamma': 0.2}) is None     # not a simulated run
