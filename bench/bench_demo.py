@@ -1,6 +1,6 @@
 # Copyright 2026 PBF spatial control developers
 # SPDX-License-Identifier: Apache-2.0
-"""Wall time of the demos, split into plant, transport and controller time (issues 6, 7).
+"""Wall time of the demos, split into plant, transport and controller time.
 
 Runs ``pbf demo`` (the default: prism, 30 layers) and the half-ellipsoid demo (100 layers)
 and reads back what the run recorded:
@@ -9,7 +9,7 @@ and reads back what the run recorded:
 * transport: the plant's publishing of frames and LayerDone (its log);
 * controller: LayerDone stamp -> PowerTable stamp (voxelizer map + SILC) and PowerTable ->
   LayerJob stamp (scanner bridge), from the header stamps in the bag; the largest layer's
-  latency is reported separately (issue 6's layer-end latency);
+  latency (LayerDone -> PowerTable) is reported separately;
 * baseline: the time the machine itself would take to scan the layers (sum of scan times),
   so ``ratio`` = wall / scan (< 1: the simulated build runs faster than the machine);
 * the same loop in one process (``pbf tune``'s :func:`pbf_core.loop.run_loop`, with the run's
@@ -27,7 +27,6 @@ import sys
 import tempfile
 import time
 
-import yaml
 
 LINE = re.compile(r'layer (\d+): (\d+) frames, scan ([\d.]+) s, thermal ([\d.]+) s, '
                   r'render ([\d.]+) s, publish ([\d.]+) s')
@@ -43,6 +42,7 @@ def stamp(msg) -> float:
 
 
 def run(name: str, args, out: Path) -> None:
+    from pbf_core.run_config import read_run_config
     from pbf_tools import bag, tune
     t0 = time.perf_counter()
     res = subprocess.run([sys.executable, '-m', 'pbf_tools.cli', 'demo', *args, '--out',
@@ -83,9 +83,9 @@ def run(name: str, args, out: Path) -> None:
         med = later[len(later) // 2]
         emit(f'{name}_layer_end_latency_median_ms', round(1e3 * med, 1), 'ms', 100.0,
              round(1e3 * med / 100.0, 3))
-    params = yaml.safe_load((out / 'params.yaml').read_text())
+    config = read_run_config(out)
     t0 = time.perf_counter()
-    tune.run_offline(params, out.parent / f'{out.name}_offline', name, out=io.StringIO())
+    tune.run_offline(config, out.parent / f'{out.name}_offline', name, out=io.StringIO())
     offline = time.perf_counter() - t0
     emit(f'{name}_offline_loop_s', round(offline, 2), 's', round(wall, 2),
          round(offline / wall, 3))

@@ -150,18 +150,18 @@ def test_control_lowers_edge_power(prism_run):
 
 def test_replay_notes_a_gain_the_recorded_run_changed(prism_run, tmp_path):
     import shutil
-    import yaml
+    from pbf_core.run_config import read_run_config
     from pbf_tools.replay import gain_note
     run_dir, _ = prism_run
-    params = yaml.safe_load((run_dir / 'params.yaml').read_text())
-    assert gain_note(run_dir / 'layers', params) == ''
+    config = read_run_config(run_dir)
+    assert gain_note(run_dir / 'layers', config) == ''
     layers = tmp_path / 'layers'
     shutil.copytree(run_dir / 'layers', layers)
     last, path = run_files.list_power_npz(layers)[-1]
     table = run_files.load_power_npz(path)
     run_files.save_power_npz(path, table.power, last, table.grid, table.nominal_power,
                              table.min_power, table.max_power, table.reference, gamma=0.25)
-    note = gain_note(layers, params)
+    note = gain_note(layers, config)
     assert note.startswith('the recorded tables were made with gamma 0.2, 0.25 ')
     assert 'this replay uses 0.2' in note
 
@@ -181,12 +181,11 @@ def test_offline_loop_gives_the_demos_jobs_maps_and_tables(prism_run, tmp_path):
     # pbf tune's loop (pbf_core.loop, one process, no ROS) with the demo's params.yaml
     # writes the same job files and computes the same maps and tables as the four nodes.
     import io
-    import yaml
+    from pbf_core.run_config import read_run_config
     from pbf_tools import tune
     run_dir, _ = prism_run
-    params = yaml.safe_load((run_dir / 'params.yaml').read_text())
     offline = tmp_path / 'offline'
-    summary = tune.run_offline(params, offline, 'offline', out=io.StringIO())
+    summary = tune.run_offline(read_run_config(run_dir), offline, 'offline', out=io.StringIO())
     assert [row['layer'] for row in summary['layers']] == [0, 1, 2, 3]
     for layer in range(4):
         name = f'scan_{layer}.xml'
@@ -465,7 +464,7 @@ def test_demo_builds_a_user_stl_part_and_keeps_a_copy(tmp_path):
     rerun = demo.build_params(argparse.Namespace(
         params=str(moved / 'params.yaml'), part=None, layers=None, control_start=None,
         open_loop=False))
-    assert rerun['run']['part'] == str(moved / 'part' / 'ring.stl')
+    assert rerun.part == str(moved / 'part' / 'ring.stl')
 
 
 def test_a_params_files_stl_path_is_relative_to_that_file(tmp_path, monkeypatch):
@@ -478,15 +477,15 @@ def test_a_params_files_stl_path_is_relative_to_that_file(tmp_path, monkeypatch)
     monkeypatch.chdir(tmp_path)
     args = argparse.Namespace(params=str(folder / 'params.yaml'), part=None, layers=None,
                               control_start=None, open_loop=False)
-    assert demo.build_params(args)['run']['part'] == str(folder / 'ring.stl')
+    assert demo.build_params(args).part == str(folder / 'ring.stl')
     args.part = 'job/ring.stl'  # an option is relative to the current directory
-    assert demo.build_params(args)['run']['part'] == str(folder / 'ring.stl')
+    assert demo.build_params(args).part == str(folder / 'ring.stl')
     args.part = 'ring.stl'
     with pytest.raises(demo.DemoError, match='existing STL file'):
         demo.build_params(args)
     # the ring is 1 mm high: 25 layers, which the default of 30 becomes; asked for, 30 fail
     args.part = 'job/ring.stl'
-    assert demo.build_params(args)['run']['layers'] == 25
+    assert demo.build_params(args).layers == 25
     args.layers = 30
     with pytest.raises(demo.DemoError, match='the part has 25 layers'):
         demo.build_params(args)
@@ -509,10 +508,11 @@ def test_params_name_the_calibrated_plant_and_refuse_a_constant_absorptivity_und
 
     curve = plant.format_absorptivity_curve(plant.PAPER_MACHINE_CURVE)
     # written out, so that a run's params.yaml names the plant it ran
-    assert params()['sim_plant'] == {'absorptivity_curve': curve}
-    seeded = params('sim_plant: {seed: 3}\n')['sim_plant']
+    assert params().section('sim_plant') == {'absorptivity_curve': curve}
+    seeded = params('sim_plant: {seed: 3}\n').section('sim_plant')
     assert seeded == {'seed': 3, 'absorptivity_curve': curve}
-    bare = params("sim_plant: {absorptivity_curve: '', absorptivity: 0.4}\n")['sim_plant']
+    bare = params("sim_plant: {absorptivity_curve: '', absorptivity: 0.4}\n").section(
+        'sim_plant')
     assert bare == {'absorptivity_curve': '', 'absorptivity': 0.4}
     with pytest.raises(demo.DemoError, match="absorptivity 0.4 needs absorptivity_curve: ''"):
         params('sim_plant: {absorptivity: 0.4}\n')
@@ -520,7 +520,7 @@ def test_params_name_the_calibrated_plant_and_refuse_a_constant_absorptivity_und
     replayed = demo.build_params(argparse.Namespace(
         params=str(tmp_path / 'p.yaml'), part=None, layers=None, control_start=None,
         open_loop=False), plant=False)
-    assert replayed['sim_plant'] == {'absorptivity': 0.4}
+    assert replayed.section('sim_plant') == {'absorptivity': 0.4}
 
 
 def test_bad_arguments_fail_in_one_line(tmp_path):
@@ -550,7 +550,7 @@ def test_bad_arguments_fail_in_one_line(tmp_path):
     import argparse
     params = demo.build_params(argparse.Namespace(params=None, part=None, layers=5,
                                                   control_start=10, open_loop=True))
-    assert params['run']['control_start'] == 10
+    assert params.control_start == 10
 
 
 def test_progress_line_names_a_layer_with_missing_frames():

@@ -1,6 +1,6 @@
 # Copyright 2026 PBF spatial control developers
 # SPDX-License-Identifier: Apache-2.0
-"""The paper's two experiments on the simulated plant, at full length (issue 7 acceptance).
+"""The paper's two experiments on the simulated plant, at full length, and their acceptance lines.
 
 Each experiment runs the default demo twice, closed loop and open loop, with every node a
 process (``pbf demo``), and compares the runs' ``summary.json``:
@@ -118,12 +118,12 @@ def test_offline_loop_reproduces_the_prism_demo(prism, tmp_path):
     # pbf tune's in-process loop with the closed-loop demo's params.yaml: the same region
     # means and powers in all 30 layers, so gains tuned with it are the demo's.
     import io
-    import yaml
+    from pbf_core.run_config import read_run_config
     from pbf_tools import tune
     closed, _ = prism
     run_dir = Path(closed['run_dir'])
-    params = yaml.safe_load((run_dir / 'params.yaml').read_text())
-    offline = tune.run_offline(params, tmp_path / 'offline', 'offline', out=io.StringIO())
+    offline = tune.run_offline(read_run_config(run_dir), tmp_path / 'offline', 'offline',
+                               out=io.StringIO())
     assert offline['reference'] == pytest.approx(closed['reference'], abs=1e-9)
     assert len(offline['layers']) == len(closed['layers']) == 30
     for a, b in zip(closed['layers'], offline['layers']):

@@ -14,8 +14,9 @@ from typing import Any, Dict, List, Optional, Tuple, Union
 
 import numpy as np
 
-from . import regions, run_config
+from . import regions
 from .grid import VoxelGrid
+from .run_config import read_run_config, RunConfig
 from .voxelize import atomic_save_npz, list_layer_npz, load_layer_npz
 
 __all__ = ['PowerFile', 'power_npz_path', 'save_power_npz', 'load_power_npz', 'list_power_npz',
@@ -42,7 +43,7 @@ class PowerFile:
         The voxel grid (None when the file has ``nx = ny = 0``).
     gamma : float
         Learning gain of the update that made the table (the live value: ``ros2 param set
-        /silc gamma`` changes it during a build); NaN in files written before it was kept.
+        /silc gamma`` changes it during a build); NaN in a file without it.
     """
 
     layer: int
@@ -139,13 +140,13 @@ def list_power_npz(directory: PathLike) -> List[Tuple[int, Path]]:
 
 @dataclass
 class RunData:
-    """Maps and power tables of a run directory, loaded once.
+    """Maps, power tables and configuration of a run directory, loaded once.
 
     Attributes
     ----------
     run_dir : Path
-    params : dict
-        ``params.yaml`` (empty if missing).
+    config : pbf_core.run_config.RunConfig
+        Its ``params.yaml``.
     grid : VoxelGrid
     layers : list of int
         Layers with a map file, ascending.
@@ -153,15 +154,15 @@ class RunData:
     powers : dict of int to PowerFile
         Power files (any layer, with or without a map).
     nominal_power : float or None
+        [W], of the power files, else of the configuration.
     control_start : int or None
         First closed-loop layer (None for an open-loop run).
     part : pbf_core.geometry.Part or None
-        The part of ``params.yaml`` (for the corner region's far side), None when it cannot
-        be made.
+        The run's part (for the corner region's far side), None when it cannot be made.
     """
 
     run_dir: Path
-    params: Dict[str, Any]
+    config: RunConfig
     grid: VoxelGrid
     layers: List[int]
     maps: Dict[int, Any]
@@ -189,13 +190,13 @@ class RunData:
         return np.full(n, nominal)
 
     def angle(self, layer: int) -> float:
-        """Hatch direction of ``layer`` [deg]."""
-        return run_config.hatch_angle_of_layer(self.params, layer)
+        """Hatch direction of ``layer`` [deg] (:meth:`RunConfig.hatch_angle`)."""
+        return self.config.hatch_angle(layer, self.part)
 
     @property
     def corner_width(self) -> float:
-        """Width of the corner region [voxels] (:func:`pbf_core.run_config.corner_width_of`)."""
-        return run_config.corner_width_of(self.params, self.grid.voxel_size)
+        """Width of the corner region [voxels] (:func:`pbf_core.regions.corner_width`)."""
+        return regions.corner_width(self.config.hatch_spacing, self.grid.voxel_size)
 
     def far_side(self, layer: int) -> Optional[float]:
         """Far side of ``layer``'s section [voxels] (:func:`pbf_core.regions.layer_far_side`)."""
@@ -203,14 +204,15 @@ class RunData:
 
 
 def load_run(run_dir: PathLike) -> RunData:
-    """Load the maps, power tables and parameters of a run directory.
+    """Load the maps, power tables and configuration of a run directory.
 
     Raises
     ------
     FileNotFoundError
         If ``run_dir`` does not exist.
     ValueError
-        If it holds no ``layers/layer_<l>.npz`` or no grid can be found.
+        If it holds no ``layers/layer_<l>.npz``, no voxel grid in them or in the power
+        files, or no valid ``params.yaml`` (:class:`pbf_core.run_config.RunConfigError`).
     """
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
@@ -219,33 +221,19 @@ def load_run(run_dir: PathLike) -> RunData:
     files = list_layer_npz(layer_dir) if layer_dir.is_dir() else []
     if not files:
         raise ValueError(f'no layer maps (layers/layer_<l>.npz) in {run_dir}')
-    params = run_config.read_params(run_dir)
+    config = read_run_config(run_dir)
     maps = {layer: load_layer_npz(p) for layer, p in files}
     powers = {layer: load_power_npz(p) for layer, p in list_power_npz(layer_dir)}
     grid = next((m.grid for m in maps.values() if m.grid is not None), None)
     if grid is None:
         grid = next((p.grid for p in powers.values() if p.grid is not None), None)
     if grid is None:
-        g = params.get('grid') if isinstance(params.get('grid'), dict) else None
-        try:
-            grid = VoxelGrid.from_dict(g) if g else None
-        except (KeyError, TypeError, ValueError):
-            grid = None
-    if grid is None:
-        raise ValueError(f'no voxel grid in the layer files or params.yaml of {run_dir}')
+        raise ValueError(f'no voxel grid in the layer or power files of {run_dir}')
     for layer, m in maps.items():
         if np.asarray(m.y_s).size != grid.num_voxels:
             raise ValueError(f'layer {layer} map has {np.asarray(m.y_s).size} voxels, '
                              f'the grid has {grid.num_voxels}')
-    nominal = next((p.nominal_power for p in powers.values()), None)
-    if nominal is None:
-        nominal = run_config.as_float(run_config.find_key(params, ('nominal_power',)))
-    if nominal is None:
-        nominal = run_config.as_float(run_config.find_key(params, ('power',)))
-    open_loop = run_config.find_key(params, ('open_loop',))
-    start = run_config.as_int(run_config.find_key(params, ('control_start', 'start_layer')))
-    if open_loop is True:
-        start = None
-    return RunData(run_dir=run_dir, params=params, grid=grid, layers=sorted(maps),
-                   maps=maps, powers=powers, nominal_power=nominal, control_start=start,
-                   part=run_config.part_of_params(params, run_dir))
+    nominal = next((p.nominal_power for p in powers.values()), config.nominal_power)
+    return RunData(run_dir=run_dir, config=config, grid=grid, layers=sorted(maps),
+                   maps=maps, powers=powers, nominal_power=nominal,
+                   control_start=config.first_controlled_layer, part=config.make_part())

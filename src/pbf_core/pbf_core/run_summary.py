@@ -20,8 +20,6 @@ import numpy as np
 
 from . import regions
 from .regions import CORNER_TRACKS, DEFAULT_DEPTH, REGIONS, SHORT_TRACK_FRACTION
-from .run_config import as_float as _as_float, as_int as _as_int, find_key as _find_key
-from .run_config import part_name as _part_name
 from .run_files import load_run, RunData
 from .voxelize import atomic_write
 
@@ -128,6 +126,17 @@ def _finite_or_none(value: float) -> Optional[float]:
     return float(value) if value is not None and math.isfinite(value) else None
 
 
+def _as_float(value: Any) -> Optional[float]:
+    """Return a summary value as a finite float, else None (null, NaN, text, booleans)."""
+    if isinstance(value, bool) or value is None:
+        return None
+    try:
+        out = float(value)
+    except (TypeError, ValueError):
+        return None
+    return out if math.isfinite(out) else None
+
+
 def _run_reference(run: RunData, override: Optional[float]) -> Tuple[Optional[float], str]:
     """Return the reference y_d of a run and where it came from."""
     if _as_float(override) is not None:
@@ -135,17 +144,16 @@ def _run_reference(run: RunData, override: Optional[float]) -> Tuple[Optional[fl
     refs = [p.reference for _, p in sorted(run.powers.items()) if math.isfinite(p.reference)]
     if refs:
         return float(refs[-1]), 'power tables'
-    ref = _as_float(_find_key(run.params, ('reference',)))
-    if ref is not None:
-        return ref, 'params.yaml'
+    if run.config.reference is not None:
+        return run.config.reference, 'params.yaml'
     layers = run.layers
     # control_start of params.yaml even for an open-loop run, so that an open-loop run
     # gets the reference its closed-loop twin would pick
-    start = _as_int(_find_key(run.params, ('control_start', 'start_layer')))
-    if start is not None and (start - 1) in run.maps:
+    start = run.config.control_start
+    if (start - 1) in run.maps:
         base = start - 1
     else:
-        before = [layer for layer in layers if start is None or layer < start]
+        before = [layer for layer in layers if layer < start]
         base = before[-1] if before else layers[-1]
     y = np.asarray(run.maps[base].y_s, dtype=np.float64).reshape(run.shape)
     ref = _auto_reference(y, run.part_mask(base))
@@ -217,7 +225,7 @@ def summarize_run(run_dir: PathLike, reference: Optional[float] = None,
         (definitions), ``layers`` (one dict per layer with a map: ``layer``,
         ``hatch_angle``, ``corner_far_side`` (:func:`far_side`, null without the part),
         ``controlled``, ``has_power_table``, ``gamma`` (the learning gain that made the
-        layer's power table, from its file; null without one or in older files),
+        layer's power table, from its file; null without one or in a file without it),
         ``samples_received``, ``samples_expected`` and the keys of
         :func:`layer_metrics`, power included, plus ``within_10pct_<region>``)
         and ``totals`` (over the window: pooled ``rms_error`` and
@@ -289,7 +297,7 @@ def summarize_run(run_dir: PathLike, reference: Optional[float] = None,
     return _jsonable({
         'version': _SUMMARY_VERSION,
         'run_dir': str(run.run_dir),
-        'part': _part_name(run.params),
+        'part': run.config.part,
         'grid': run.grid.to_dict(),
         'control_start': start,
         'nominal_power': run.nominal_power,

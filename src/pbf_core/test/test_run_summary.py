@@ -8,8 +8,9 @@ import math
 from pathlib import Path
 
 import numpy as np
-from pbf_core import regions, run_config, run_files, run_summary
+from pbf_core import regions, run_files, run_summary
 from pbf_core.grid import VoxelGrid
+from pbf_core.run_config import RunConfig
 from pbf_core.voxelize import LayerResult, load_layer_npz, save_layer_npz
 import pytest
 import yaml
@@ -88,9 +89,10 @@ def make_run(tmp_path: Path, name: str = 'run', params=None) -> Path:
     run = tmp_path / name
     run.mkdir()
     if params is None:
-        params = {'part': 'synthetic', 'layers': 4, 'control_start': 2, 'gamma': 0.2,
-                  'reference': 40.0, 'nominal_power': 250.0, 'hatch_angle': 90.0,
-                  'layer_rotation': 0.0}
+        params = {'run': {'part': 'synthetic', 'layers': 4, 'control_start': 2},
+                  'common': {'nominal_power': 250.0},
+                  'scanner_bridge': {'hatch_angle': 90.0, 'layer_rotation': 0.0},
+                  'silc': {'gamma': 0.2, 'reference': 40.0}}
     (run / 'params.yaml').write_text(yaml.safe_dump(params))
     write_layer(run, 0, layer_map(40, 50, 70))
     write_layer(run, 1, layer_map(40, 50, 70))
@@ -121,8 +123,8 @@ def test_regions_match_hand_masks():
 
 def test_corner_is_the_band_at_the_far_side_by_hand():
     part = part_mask()
-    assert run_config.corner_width_of({}, 0.5) == pytest.approx(2.0)
-    assert run_config.corner_width_of({'scanner_bridge': {'hatch_spacing': 0.05}}, 0.5) == 1.0
+    assert regions.corner_width(0.1, 0.5) == pytest.approx(2.0)
+    assert regions.corner_width(0.05, 0.5) == 1.0
     # 3 voxels from x = 13: centres at x >= 10 add column ix 10 (rows 1..8)
     wide = regions.corner_mask(part, 90.0, 3.0)
     expected = tail_mask()
@@ -141,11 +143,6 @@ def test_corner_is_the_band_at_the_far_side_by_hand():
     for bad in (0.0, -1.0, math.nan):
         with pytest.raises(ValueError, match='corner width'):
             regions.corner_mask(part, 90.0, bad)
-
-
-def test_default_hatch_spacing_is_the_planners():
-    from pbf_core.scanpath import ScanParams
-    assert run_config.DEFAULT_HATCH_SPACING == ScanParams().hatch_spacing
 
 
 def _last_track_voxels(plan, tracks=10):
@@ -168,7 +165,7 @@ def test_corner_is_the_plans_last_ten_tracks():
     # exactly the voxels of the last ten tracks (x from 9.05 to 9.95 mm).
     from pbf_core import geometry, scanpath
     params = scanpath.ScanParams(voxel_size=0.5)
-    width = run_config.corner_width_of({}, 0.5)
+    width = regions.corner_width(RunConfig().hatch_spacing, 0.5)
     prism = geometry.prism()
     plan = scanpath.plan_layer(prism, 0, params)
     part, truth, _ = _last_track_voxels(plan)
@@ -297,8 +294,8 @@ def test_summarize_run(tmp_path):
 
 
 def test_reference_fallbacks(tmp_path):
-    params = {'part': 'synthetic', 'control_start': 2, 'nominal_power': 250.0,
-              'hatch_angle': 90.0, 'reference': 'auto'}
+    params = {'run': {'part': 'synthetic', 'control_start': 2},
+              'scanner_bridge': {'hatch_angle': 90.0}, 'silc': {'reference': 'auto'}}
     run = make_run(tmp_path, params=params)
     for p in (run / 'layers').glob('power_*.npz'):
         p.unlink()
@@ -315,11 +312,14 @@ def test_reference_fallbacks(tmp_path):
     assert s['control_start'] is None
     (run / 'params.yaml').write_text(yaml.safe_dump({'run': {'open_loop': True}}))
     assert run_summary.summarize_run(run)['reference'] == 41.0
-    (run / 'params.yaml').write_text(yaml.safe_dump({'reference': 42.5, 'open_loop': True,
-                                                     'control_start': 2}))
+    (run / 'params.yaml').write_text(yaml.safe_dump({'run': {'open_loop': True,
+                                                             'control_start': 2},
+                                                     'common': {'nominal_power': 240.0},
+                                                     'silc': {'reference': 42.5}}))
     s = run_summary.summarize_run(run)
     assert s['reference'] == 42.5 and s['control_start'] is None
-    assert s['nominal_power'] is None and s['layers'][0]['u_mean'] is None
+    # no power files: the layers ran at the configuration's nominal power
+    assert s['nominal_power'] == 240.0 and s['layers'][0]['u_mean'] == 240.0
     assert s['totals']['window_start'] == 0
 
 
@@ -369,23 +369,16 @@ def test_check_summary_against_maps(tmp_path):
         == math.inf
 
 
-def test_hatch_angle_and_params(tmp_path):
-    assert run_config.hatch_angle_of_layer({'part': 'half_ellipsoid'}, 2) == pytest.approx(134.0)
-    assert run_config.hatch_angle_of_layer({'part': 'prism'}, 5) == 90.0
-    nested = {'scan': {'hatch_angle': 10, 'layer_rotation': 67}}
-    assert run_config.hatch_angle_of_layer(nested, 3) == pytest.approx(31.0)
-    assert run_config.hatch_angle_of_layer({}, 3) == 0.0
-    (tmp_path / 'params.yaml').write_text('- not a mapping\n')
-    assert run_config.read_params(tmp_path) == {}
-    assert run_config.read_params(tmp_path / 'missing') == {}
-
-
 def test_bad_run_dirs(tmp_path):
     with pytest.raises(FileNotFoundError, match='does not exist'):
         run_summary.summarize_run(tmp_path / 'nope')
     (tmp_path / 'empty').mkdir()
     with pytest.raises(ValueError, match='no layer maps'):
         run_summary.summarize_run(tmp_path / 'empty')
+    run = make_run(tmp_path)
+    (run / 'params.yaml').unlink()
+    with pytest.raises(ValueError, match='cannot read .*params.yaml'):
+        run_summary.summarize_run(run)
 
 
 def _gain_summary():
@@ -431,19 +424,3 @@ def test_region_gains_recover_the_slope():
     assert late['layers'] == 5 and late['gain'] == pytest.approx(0.5, abs=0.03)
     # a smaller spread than min_power_range gives no gain
     assert run_summary.region_gains(_gain_summary(), min_power_range=25.0)['edge']['gain'] is None
-    assert run_config.silc_gamma({'silc': {'gamma': 0.25}}) == 0.25
-    assert run_config.silc_gamma({'silc': {}}) is None
-
-
-def test_plant_description_names_the_simulated_plant():
-    from pbf_core import plant
-    default = plant.format_absorptivity_curve(plant.PAPER_MACHINE_CURVE)
-    calibrated = run_config.plant_description({'sim_plant': {'absorptivity_curve': default}})
-    assert "paper's machine" in calibrated
-    # runs from before the calibration had no curve: the constant absorptivity
-    for sim in ({}, {'absorptivity_curve': ''}):
-        assert run_config.plant_description({'sim_plant': sim}).startswith('bare conduction')
-    other = run_config.plant_description({'sim_plant': {'absorptivity_curve': '150:0.3,350:0.4'}})
-    assert other.startswith('absorptivity curve 150:0.3,350:0.4 (not the default')
-    assert 'unreadable' in run_config.plant_description({'sim_plant': {'absorptivity_curve': 'x'}})
-    assert run_config.plant_description({'gamma': 0.2}) is None     # not a simulated run

@@ -20,7 +20,6 @@ Run directory::
 """
 
 import argparse
-import copy
 import datetime
 import math
 import os
@@ -28,9 +27,10 @@ from pathlib import Path
 import shutil
 import sys
 import time
-from typing import Any, Dict, List, Optional, Sequence
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
+from pbf_core.run_config import PARAMS_FILE, PART_DEFAULTS, PART_DIR, RunConfig, RunConfigError
 import yaml
 
 from .procs import allocate_domain, ProcessGroup, stop_requests, tail
@@ -49,265 +49,113 @@ NODES = (
     ('scanner_bridge', 'pbf_scanner_bridge', 'scanner_bridge_node', 'pbf_scanner_bridge.node'),
 )
 
-DEFAULTS: Dict[str, Dict[str, Any]] = {
-    'run': {
-        'part': 'prism',
-        'layers': 30,
-        'control_start': 10,
-        'open_loop': False,
-        'layer_timeout': 120.0,
-    },
-    # Values every node that declares them receives.
-    'common': {
-        'layer_thickness': 0.04,
-        'nominal_power': 250.0,
-        'min_power': 150.0,
-        'max_power': 350.0,
-        'max_change': 25.0,
-        'sample_rate': 2000.0,
-        'speed': 800.0,
-        'hatch_spacing': 0.1,
-        'voxel_size': 0.5,
-    },
-    'scanner_bridge': {},
-    'sim_plant': {},
-    'voxelizer': {},
-    'silc': {'gamma': 0.2, 'reference': 'auto'},
-}
-
-PART_DEFAULTS: Dict[str, Dict[str, Dict[str, Any]]] = {
-    'prism': {},
-    # The paper's second experiment: 4 mm high (100 layers of 40 um), gamma 0.25, and "after
-    # a new configuration of the camera aperture, the reference output is 75": 12 times the
-    # prism's exposure gives an interior of 75.2 px at 250 W (the prism's: 42.7 px).
-    'half_ellipsoid': {'run': {'layers': 100}, 'silc': {'gamma': 0.25},
-                       'sim_plant': {'exposure_scale': 12.0}},
-}
-
 
 class DemoError(RuntimeError):
     """A demo that cannot run or did not finish; the message is one line for the user."""
 
 
-def merge(base: Dict[str, Any], over: Dict[str, Any]) -> Dict[str, Any]:
-    """Return ``base`` updated section by section with ``over`` (neither is changed)."""
-    out = copy.deepcopy(base)
-    for section, values in (over or {}).items():
-        if isinstance(values, dict) and isinstance(out.get(section), dict):
-            out[section].update(values)
-        else:
-            out[section] = copy.deepcopy(values)
-    return out
+def build_params(args: argparse.Namespace, plant: bool = True) -> RunConfig:
+    """Return the run's configuration: defaults, part defaults, ``--params`` file, options.
 
+    Parsed and checked once (:meth:`pbf_core.run_config.RunConfig.from_mapping`, the part
+    loaded and the layer options checked against it). With ``plant`` (a run that starts the
+    simulated plant) the ``sim_plant`` section gets the plant node's default
+    ``absorptivity_curve`` written out, so that ``params.yaml`` names the plant it ran, and an
+    ``absorptivity`` that curve would override is refused; ``pbf replay``, which runs no
+    plant, leaves it as given.
 
-def build_params(args: argparse.Namespace, plant: bool = True) -> Dict[str, Any]:
-    """Return the run's parameters: defaults, part defaults, ``--params`` file, options.
-
-    With ``plant`` (a run that starts the simulated plant) the ``sim_plant`` section gets the
-    plant node's default ``absorptivity_curve`` written out, and an ``absorptivity`` that
-    curve would override is refused; ``pbf replay``, which runs no plant, leaves it as given.
+    Raises
+    ------
+    DemoError
+        With the one-line reason of a file or option the run cannot use.
     """
-    user: Dict[str, Any] = {}
-    if args.params:
-        path = Path(args.params)
-        try:
-            user = yaml.safe_load(path.read_text()) or {}
-        except (OSError, yaml.YAMLError) as exc:
-            raise DemoError(f'cannot read --params {path}: {exc}') from None
-        if not isinstance(user, dict):
-            raise DemoError(f'--params {path} must hold a mapping of sections')
-        unknown = set(user) - set(DEFAULTS)
-        if unknown:
-            raise DemoError(f'--params {path}: unknown sections {sorted(unknown)}; valid: '
-                            f'{sorted(DEFAULTS)}')
-    source, typed = '--part', args.part
-    if args.part:
-        part = resolve_part(args.part)
-    elif (user.get('run') or {}).get('part'):
-        typed = str(user['run']['part'])
-        part = resolve_part(typed, Path(args.params).parent)
-        source = f'run.part of {args.params}'
-    else:
-        part = DEFAULTS['run']['part']
-    key = part if part in PART_DEFAULTS else 'stl'
-    params = merge(merge(DEFAULTS, PART_DEFAULTS.get(key, {})), user)
-    sim = params['sim_plant']
+    options = {'part': args.part, 'layers': args.layers, 'control_start': args.control_start,
+               'open_loop': args.open_loop, 'check': True}
+    try:
+        if args.params:
+            config = RunConfig.load(args.params, f'--params {args.params}', **options)
+        else:
+            config = RunConfig.from_mapping(None, **options)
+    except RunConfigError as exc:
+        raise DemoError(str(exc)) from None
+    sim = config.section('sim_plant')
     if plant and 'absorptivity_curve' not in sim:
-        # The plant node's default, written out so that params.yaml names the plant it ran.
         if 'absorptivity' in sim:
             raise DemoError(f"--params {args.params}: sim_plant absorptivity {sim['absorptivity']}"
                             " needs absorptivity_curve: '' beside it (the default curve, the "
                             "calibration to the paper's machine, sets the absorptivity at "
                             'every power)')
         from pbf_core.plant import format_absorptivity_curve, PAPER_MACHINE_CURVE
-        sim['absorptivity_curve'] = format_absorptivity_curve(PAPER_MACHINE_CURVE)
-    run = params['run']
-    run['part'] = part
-    if args.layers is not None:
-        run['layers'] = args.layers
-    if args.control_start is not None:
-        run['control_start'] = args.control_start
-    if args.open_loop:
-        run['open_loop'] = True
-    from pbf_core.geometry import PART_PRESETS, part_spec_problem
-    if part_spec_problem(part) is not None:
-        raise DemoError(f"{source} must be {', '.join(PART_PRESETS)} or an existing STL file, "
-                        f'got {typed!r}' + (f' ({part})' if typed != part else ''))
-    if not (isinstance(run['layers'], int) and run['layers'] >= 1):
-        raise DemoError(f"--layers must be an integer >= 1, got {run['layers']!r}")
-    if not (isinstance(run['control_start'], int) and run['control_start'] >= 0):
-        raise DemoError(f"--control-start must be an integer >= 0, got {run['control_start']!r}")
-    explicit = args.layers is not None or 'layers' in (user.get('run') or {})
-    check_part_and_layers(params, source, explicit)
-    return params
+        config = config.with_sections(
+            {'sim_plant': {'absorptivity_curve': format_absorptivity_curve(PAPER_MACHINE_CURVE)}})
+    return config
 
 
-def check_part_and_layers(params: Dict[str, Any], source: str = '--part',
-                          explicit_layers: bool = True) -> None:
-    """Load the run's part as the nodes will and check the layer options against it.
-
-    So that a bad STL file, more layers than the part has or a control start after the
-    last layer stop the demo before any process starts, in one line, instead of a node
-    failing (or the demo waiting for layers the bridge will never write).
-
-    Parameters
-    ----------
-    params : dict
-        The run's parameters (:func:`build_params`); ``run.layers`` is lowered to the
-        part's layer count when it was not asked for (``explicit_layers`` False: the
-        default 30 layers of an STL part only 1 mm high become its 25).
-    source : str
-        Where the part was named, for the message.
-    explicit_layers : bool
-        Whether the user gave the layer count (``--layers`` or ``run.layers``).
-
-    Raises
-    ------
-    DemoError
-        On a part that cannot be loaded, a ``run.layers`` the user gave above the part's
-        layer count (from the bridge's ``first_layer``), or ``run.control_start`` at or
-        after ``run.layers`` in a closed-loop run.
-    """
-    from pbf_core.geometry import make_part
-    run = params['run']
-    bridge = {**params['common'], **params['scanner_bridge']}
-    thickness = float(bridge.get('layer_thickness', DEFAULTS['common']['layer_thickness']))
-    try:
-        part = make_part(run['part'], layer_thickness=thickness)
-    except Exception as exc:  # trimesh raises many kinds on a file it cannot read
-        raise DemoError(f"{source}: cannot load {run['part']}: {exc}") from None
-    first = int(bridge.get('first_layer', 0))
-    available = part.num_layers - first
-    if run['layers'] > available and not explicit_layers:
-        run['layers'] = max(available, 1)
-    if run['layers'] > available:
-        height = part.num_layers * thickness
-        raise DemoError(
-            f"--layers {run['layers']}: the part has {part.num_layers} layers ({height:.3g} mm "
-            f'at {thickness:g} mm)' + (f', {available} from layer {first}' if first else ''))
-    if not run['open_loop'] and run['control_start'] >= run['layers']:
-        raise DemoError(
-            f"--control-start {run['control_start']} is not before the run's end (layers 0 to "
-            f"{run['layers'] - 1}), so SILC would never act; --open-loop runs without control")
-
-
-def resolve_part(part: str, base: Optional[Path] = None) -> str:
-    """Return a preset part name as it is and an STL file's path made absolute.
-
-    Parameters
-    ----------
-    part : str
-        ``prism``, ``half_ellipsoid`` or the path of an STL file.
-    base : Path, optional
-        Folder a relative path is first looked up in (that of the ``--params`` file that
-        names it); then the current directory. A file that is in neither but in
-        ``base/part/`` is that copy: the ``--params`` file is a run's ``params.yaml`` and
-        the run directory was moved (:func:`pbf_core.run_config.pinned_part`).
-
-    Returns
-    -------
-    str
-        The name, or the absolute path (of the first folder holding it; of ``base``, or the
-        current directory, when none does, for the caller's error).
-    """
-    from pbf_core.run_config import pinned_part
-    if part in PART_DEFAULTS:
-        return part
-    path = Path(part).expanduser()
-    if base is not None and not (path.is_file() or (Path(base) / path).is_file()):
-        copy = pinned_part(str(path), base)
-        if copy != str(path):
-            return str(Path(copy).absolute())
-    if path.is_absolute():
-        return str(path)
-    candidates = ([Path(base) / path] if base is not None else []) + [Path.cwd() / path]
-    found = next((c for c in candidates if c.is_file()), candidates[0])
-    return str(found.absolute())
-
-
-def pin_part(params: Dict[str, Any], run_dir: Path) -> Dict[str, Any]:
-    """Copy a run's STL part into ``run_dir/part/`` and point the parameters at the copy.
+def pin_part(config: RunConfig, run_dir: Path) -> RunConfig:
+    """Copy a run's STL part into ``run_dir/part/`` and point the configuration at the copy.
 
     So that the run directory keeps what was built: ``params.yaml`` and every node's file
     name the copy, which a later change or removal of the user's file does not touch (and
-    which :func:`pbf_core.run_config.part_of_params` finds when the run directory has moved).
+    which :func:`pbf_core.run_config.resolve_part` finds when the run directory has moved).
 
     Parameters
     ----------
-    params : dict
-        The run's parameters (:func:`build_params`); not modified.
+    config : RunConfig
+        The run's configuration (:func:`build_params`).
     run_dir : Path
         The run directory.
 
     Returns
     -------
-    dict
-        ``params`` itself for a preset part, else a copy naming the STL copy.
+    RunConfig
+        ``config`` itself for a preset part, else the configuration naming the STL copy.
     """
-    from pbf_core.run_config import PART_DIR
-    part = str(params['run']['part'])
-    if part in PART_DEFAULTS:
-        return params
-    source = Path(part)
+    if config.part in PART_DEFAULTS:
+        return config
+    source = Path(config.part)
     dest = (run_dir / PART_DIR / source.name).absolute()
     dest.parent.mkdir(parents=True, exist_ok=True)
     if not (dest.exists() and os.path.samefile(source, dest)):
         shutil.copyfile(source, dest)
-    pinned = copy.deepcopy(params)
-    pinned['run']['part'] = str(dest)
-    return pinned
+    return config.with_sections({'run': {'part': str(dest)}})
 
 
-def node_parameters(params: Dict[str, Any], name: str, run_dir: Path) -> Dict[str, Any]:
-    """Return the ROS parameters of node ``name`` for this run."""
-    run = params['run']
-    values = dict(params['common'])
-    values['part'] = run['part']
-    values['num_layers'] = run['layers']
+def node_parameters(config: RunConfig, name: str, run_dir: Path) -> Dict[str, Any]:
+    """Return the ROS parameters of node ``name`` for this run.
+
+    The run's part, layer count and folders, and what each node needs in a demo, between the
+    ``common`` section and the node's own (:meth:`RunConfig.node_values`).
+    """
+    own: Dict[str, Any] = {'part': config.part, 'num_layers': config.layers}
+    not_common: tuple = ()
     if name == 'silc':
-        values.update(start_layer=(run['layers'] + 1 if run['open_loop']
-                                   else run['control_start']),
-                      state_dir=str(run_dir / 'silc_state'),
-                      output_dir=str(run_dir / 'layers'))
+        own.update(start_layer=(config.layers + 1 if config.open_loop
+                                else config.control_start),
+                   state_dir=str(run_dir / 'silc_state'), output_dir=str(run_dir / 'layers'))
     elif name == 'voxelizer':
-        values.update(output_dir=str(run_dir / 'layers'))
+        own.update(output_dir=str(run_dir / 'layers'))
     elif name == 'scanner_bridge':
         # Voxelizer, plant and recorder (which subscribes once it has seen the bridge).
-        values.update(job_dir=str(run_dir / 'jobs'), wait_for_subscribers=3)
+        own.update(job_dir=str(run_dir / 'jobs'), wait_for_subscribers=3)
     elif name == 'sim_plant':
         # The plant's min/max_power are the laser's range (what a machine refuses to run),
         # not the controller's limits of the common section.
-        values.pop('min_power', None)
-        values.pop('max_power', None)
-        values.update(realtime=False, wait_for_subscribers=2)
-    values.update(params.get(name) or {})
-    return values
+        not_common = ('min_power', 'max_power')
+        own.update(realtime=False, wait_for_subscribers=2)
+    return config.node_values(name, own, not_common)
 
 
 def declared_names(module: str) -> List[str]:
     """Return the parameter names a node module declares (its ``PARAMS`` table)."""
     mod = __import__(module, fromlist=['PARAMS'])
     return [p.name for p in mod.PARAMS]
+
+
+def write_run_config(run_dir: Path, config: RunConfig) -> Path:
+    """Write ``RUN/params.yaml``: the run's configuration, every section written out."""
+    path = Path(run_dir) / PARAMS_FILE
+    path.write_text(yaml.safe_dump(config.to_mapping(), sort_keys=False))
+    return path
 
 
 def write_node_config(path: Path, node_name: str, values: Dict[str, Any],
@@ -476,11 +324,12 @@ def _fmt_time(seconds: float) -> str:
     return f'{seconds // 60}:{seconds % 60:02d}'
 
 
-def prepare_run_dir(run_dir: Path, params: Dict[str, Any], nodes, extra_dirs=()) -> list:
-    """Lay out a run directory and return each node's ``ros2 run`` command.
+def prepare_run_dir(run_dir: Path, config: RunConfig, nodes,
+                    extra_dirs=()) -> Tuple[RunConfig, list]:
+    """Lay out a run directory; return the run's configuration and each node's command.
 
     Creates ``config/``, ``layers/``, ``silc_state/``, ``logs/`` (and ``extra_dirs``), copies
-    an STL part into ``part/`` (:func:`pin_part`; ``params`` is updated in place to name the
+    an STL part into ``part/`` (:func:`pin_part`; the configuration returned names the
     copy), writes ``params.yaml`` and ``config/<node>.yaml`` (the parameters each node
     declares), and refuses a directory that already holds a ``bag/``.
     """
@@ -488,16 +337,16 @@ def prepare_run_dir(run_dir: Path, params: Dict[str, Any], nodes, extra_dirs=())
         (run_dir / sub).mkdir(parents=True, exist_ok=True)
     if (run_dir / 'bag').exists():
         raise DemoError(f'{run_dir / "bag"} exists already: choose a new --out directory')
-    params.update(pin_part(params, run_dir))
-    (run_dir / 'params.yaml').write_text(yaml.safe_dump(params, sort_keys=False))
+    config = pin_part(config, run_dir)
+    write_run_config(run_dir, config)
     commands = []
     for name, pkg, exe, module in nodes:
         cfg = run_dir / 'config' / f'{name}.yaml'
-        write_node_config(cfg, name, node_parameters(params, name, run_dir),
+        write_node_config(cfg, name, node_parameters(config, name, run_dir),
                           declared_names(module))
         commands.append((name, ['ros2', 'run', pkg, exe, '--ros-args', '-r', f'__node:={name}',
                                 '--params-file', str(cfg)]))
-    return commands
+    return config, commands
 
 
 FASTDDS_PROFILES_ENV = 'FASTRTPS_DEFAULT_PROFILES_FILE'
@@ -552,12 +401,11 @@ def start_environment(run_dir: Path):
     return domain, ProcessGroup(run_dir / 'logs', env)
 
 
-def run_demo(params: Dict[str, Any], run_dir: Path, out=sys.stdout) -> int:
-    """Run the demo of ``params`` into ``run_dir``; return the exit code."""
-    run = params['run']
-    num_layers = int(run['layers'])
+def run_demo(config: RunConfig, run_dir: Path, out=sys.stdout) -> int:
+    """Run the demo of ``config`` into ``run_dir``; return the exit code."""
+    num_layers = config.layers
     bag_dir = run_dir / 'bag'
-    commands = prepare_run_dir(run_dir, params, NODES, ('jobs',))
+    config, commands = prepare_run_dir(run_dir, config, NODES, ('jobs',))
     domain, group = start_environment(run_dir)
     interrupted = {'flag': False}
     with stop_requests(interrupted):
@@ -565,15 +413,14 @@ def run_demo(params: Dict[str, Any], run_dir: Path, out=sys.stdout) -> int:
         t0 = time.monotonic()
         status = 0
         try:
-            mode = ('open loop' if run['open_loop']
-                    else f'SILC from layer {run["control_start"]}')
-            print(f'pbf demo: {run["part"]}, {num_layers} layers, {mode}, ROS domain '
+            mode = ('open loop' if config.open_loop
+                    else f'SILC from layer {config.control_start}')
+            print(f'pbf demo: {config.part}, {num_layers} layers, {mode}, ROS domain '
                   f'{domain.domain_id}, run directory {run_dir}', file=out)
             print(f'pbf demo: from another shell: export ROS_DOMAIN_ID={domain.domain_id} '
                   'ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST (then e.g. ros2 param set /silc '
                   'gamma 0.25)', file=out)
-            from pbf_core.run_config import plant_description
-            print(f'pbf demo: plant {plant_description(params)}', file=out, flush=True)
+            print(f'pbf demo: plant {config.plant_description()}', file=out, flush=True)
             monitor = Monitor(domain.domain_id, run_dir / 'layers')
             group.start('recorder',
                         ['ros2', 'bag', 'record', '-o', str(bag_dir)] + list(TOPICS))
@@ -587,8 +434,8 @@ def run_demo(params: Dict[str, Any], run_dir: Path, out=sys.stdout) -> int:
                                                 '/pbf/power_table': 1, '/pbf/job': 2,
                                                 '/pbf/melt_pool': 2}, 60.0, interrupted)
                 group.start(name, cmd)
-            status = follow(monitor, group, num_layers, float(run['layer_timeout']), t0,
-                            interrupted, out, params)
+            status = follow(monitor, group, num_layers, config.layer_timeout, t0,
+                            interrupted, out, config)
         except DemoError as exc:
             print(f'pbf demo: {exc}', file=sys.stderr)
             status = 1
@@ -689,15 +536,14 @@ def progress_line(msg, num_layers: int, elapsed: float, reference: Optional[floa
 
 
 def follow(monitor: Monitor, group: ProcessGroup, num_layers: int, layer_timeout: float,
-           t0: float, interrupted: Dict[str, bool], out,
-           params: Optional[Dict[str, Any]] = None) -> int:
+           t0: float, interrupted: Dict[str, bool], out, config: RunConfig) -> int:
     """Follow the build until the table for ``num_layers`` is out; print progress."""
-    from pbf_core import regions, run_config
+    from pbf_core import regions
 
     from .conversions import grid_from_msg
     last_event = time.monotonic()
     reference = None
-    part = run_config.part_of_params(params or {})
+    part = config.make_part()
     while True:
         monitor.spin(0.2)
         check_alive(group)
@@ -709,8 +555,8 @@ def follow(monitor: Monitor, group: ProcessGroup, num_layers: int, layer_timeout
             last_event = time.monotonic()
             reference = latest_reference(monitor.layers_dir) or reference
             msg = monitor.maps[layer]
-            angle = run_config.hatch_angle_of_layer(params or {}, layer)
-            width = run_config.corner_width_of(params or {}, float(msg.grid.voxel_size))
+            angle = config.hatch_angle(layer, part)
+            width = regions.corner_width(config.hatch_spacing, float(msg.grid.voxel_size))
             far = regions.layer_far_side(part, layer, angle, grid_from_msg(msg.grid))
             print(progress_line(msg, num_layers, time.monotonic() - t0, reference, angle,
                                 width, far), file=out, flush=True)
@@ -758,9 +604,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     """Entry of ``pbf demo``."""
     try:
-        params = build_params(args)
-        run_dir = Path(args.out) if args.out else default_run_dir(params['run']['part'])
-        return run_demo(params, run_dir.resolve())
+        config = build_params(args)
+        run_dir = Path(args.out) if args.out else default_run_dir(config.part)
+        return run_demo(config, run_dir.resolve())
     except DemoError as exc:
         print(f'pbf demo: {exc}', file=sys.stderr)
         return 2

@@ -30,6 +30,7 @@ import time
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
+from pbf_core.run_config import RunConfig
 
 from .demo import (build_params, check_alive, DemoError, Monitor, PARAMETER_EVENTS,
                    prepare_run_dir, start_environment, wait_graph)
@@ -277,7 +278,7 @@ def _drive(bag_dir: Path, out_dir: Path, data: Dict[str, Any],
     return status, diffs, applied
 
 
-def replay(bag_dir: Path, out_dir: Path, params: Dict[str, Any], tolerance: float,
+def replay(bag_dir: Path, out_dir: Path, config: RunConfig, tolerance: float,
            layer_timeout: float, out=sys.stdout, data: Optional[Dict[str, Any]] = None,
            apply_changes: bool = True) -> int:
     """Replay ``bag_dir`` into fresh nodes; return the exit code.
@@ -291,7 +292,7 @@ def replay(bag_dir: Path, out_dir: Path, params: Dict[str, Any], tolerance: floa
     for change in data.get('changes', []) if apply_changes else []:
         if change.reapplied:
             pending.setdefault(change.layer, []).append(change)
-    commands = prepare_run_dir(out_dir, params, REPLAY_NODES)
+    _, commands = prepare_run_dir(out_dir, config, REPLAY_NODES)
     domain, group = start_environment(out_dir)
     interrupted = {'flag': False}
     with stop_requests(interrupted):
@@ -325,15 +326,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         'unless --params is given')
 
 
-def gain_note(layers_dir: Path, params: Dict[str, Any]) -> str:
+def gain_note(layers_dir: Path, config: RunConfig) -> str:
     """Say when the recorded run's tables were made with a gain the replay will not use.
 
     Parameters
     ----------
     layers_dir : Path
         The recorded run's ``layers/`` (its ``power_<l>.npz`` record their gain).
-    params : dict
-        The replay's parameters.
+    config : RunConfig
+        The replay's configuration.
 
     Returns
     -------
@@ -344,7 +345,7 @@ def gain_note(layers_dir: Path, params: Dict[str, Any]) -> str:
     from pbf_silc.node import PARAMS
 
     default = next(p.default for p in PARAMS if p.name == 'gamma')
-    used = (params.get('silc') or {}).get('gamma', default)
+    used = config.gamma if config.gamma is not None else default
     recorded = []
     for _, path in run_files.list_power_npz(layers_dir) if layers_dir.is_dir() else []:
         gamma = run_files.load_power_npz(path).gamma
@@ -369,17 +370,17 @@ def main(args: argparse.Namespace) -> int:
                             part=None, layers=None, control_start=None, open_loop=False)
     apply = args.live_changes == 'apply' or (args.live_changes == 'auto' and not args.params)
     try:
-        params = build_params(ns, plant=False)   # a replay runs no plant
+        config = build_params(ns, plant=False)   # a replay runs no plant
         data = load_bag(bag_dir)
         if data['has_events']:
             announce_changes(data['changes'], apply)
         else:
-            # A bag recorded before the demo recorded /parameter_events: the run's power
-            # files still say which gain made each table.
-            note = gain_note(bag_dir.parent / 'layers', params)
+            # A bag without /parameter_events: the run's power files still say which gain
+            # made each table.
+            note = gain_note(bag_dir.parent / 'layers', config)
             if note:
                 print(f'pbf replay: note: {note}', flush=True)
-        return replay(bag_dir, Path(args.out).resolve(), params, args.tolerance,
+        return replay(bag_dir, Path(args.out).resolve(), config, args.tolerance,
                       args.layer_timeout, data=data, apply_changes=apply)
     except DemoError as exc:
         print(f'pbf replay: {exc}', file=sys.stderr)

@@ -38,7 +38,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 from matplotlib import colormaps
 from matplotlib.figure import Figure
 import numpy as np
-from pbf_core import regions, run_config, run_files, run_summary
+from pbf_core import regions, run_files, run_summary
 from pbf_core.voxelize import atomic_write
 
 __all__ = ['REPORT_DIRNAME', 'default_layers', 'render_report', 'main']
@@ -254,7 +254,7 @@ def _gains_of(run: _Run) -> List[float]:
     changed = gamma_changes(run.summary)
     if changed:
         return list(dict.fromkeys(g for g, _, _ in changed))
-    gamma = run_config.silc_gamma(run.data.params)
+    gamma = run.data.config.gamma
     return [] if gamma is None else [gamma]
 
 
@@ -365,9 +365,7 @@ def _key_numbers(runs: List[_Run]) -> List[Tuple[str, str]]:
                      else f"not within 10 % at the last layer ({t['window_end']})")
         rows.append((f'{_REGION_LABELS[region]}: mean within 10 % of y_d from layer '
                      '(and after)', unsettled if settled is None else _fmt(settled)))
-    plant_text = run_config.plant_description(main.data.params)
-    if plant_text:
-        rows.append(('simulated plant', plant_text))
+    rows.append(('simulated plant', main.data.config.plant_description()))
     rows += [('RMS error, all voxels (window)', _fmt(t['rms_error'])),
              ('RMS error, edge voxels (window)', _fmt(t['rms_error_edge'])),
              ('mean |edge average - y_d| (window)', _fmt(t['mean_abs_edge_error'])),
@@ -435,7 +433,7 @@ def _write_html(path: Path, runs: List[_Run], figures: List[Tuple[str, str]]) ->
     parts.append('<h2>Parameters</h2>')
     for run in reversed(runs):
         parts.append(f'<h3>{html.escape(run.label)}</h3>')
-        rows = _flatten(run.data.params) or [('params.yaml', 'missing or empty')]
+        rows = _flatten(run.data.config.to_mapping())
         parts.append(_table(rows))
     parts.append('</body></html>\n')
     text = '\n'.join(parts)

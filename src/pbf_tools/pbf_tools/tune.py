@@ -1,14 +1,14 @@
 """``pbf tune``: the demo's closed loop in one process, for a list of learning gains.
 
-For each gain it runs :func:`pbf_core.loop.run_loop` with the parameters ``pbf demo`` would
-use (the same defaults, part defaults, ``--params`` file and options, turned into each node's
-configuration by the node's own functions), writes a run directory that ``pbf report``
-reads (``params.yaml``, ``jobs/``, ``layers/``, ``summary.json``), and prints, per gain,
-what the issue's acceptance looks at: each region's error at layer ``control_start + 10``
-("by layer 20"), the layer from which each region stays within 10 %, the RMS and the mean
-absolute value of the edge error from that layer on against an open-loop run of the same
-part, and the final edge and interior powers. The
-open-loop run is made once, first.
+For each gain it runs :func:`pbf_core.loop.run_loop` with the configuration ``pbf demo``
+would use (:func:`pbf_tools.demo.build_params`: the same defaults, part defaults,
+``--params`` file and options, turned into each node's configuration by the node's own
+functions), writes a run directory that ``pbf report`` reads (``params.yaml``, ``jobs/``,
+``layers/``, ``summary.json``), and prints, per gain, the paper's measures of its two
+experiments: each region's error at layer ``control_start + 10`` ("by layer 20"), the layer
+from which each region stays within 10 %, the RMS and the mean absolute value of the edge
+error from that layer on against an open-loop run of the same part, and the final edge and
+interior powers. The open-loop run is made once, first.
 
 It is the demo without ROS: the maps and tables are the demo's (a test compares them), in
 the plant's time (the default prism: ~12 s a run against 25-39 s for ``pbf demo``).
@@ -22,7 +22,7 @@ import sys
 import time
 from typing import Any, Dict, List, Optional, TYPE_CHECKING
 
-import yaml
+from pbf_core.run_config import RunConfig
 
 from . import demo
 from .planning import cli_command, CliError
@@ -45,7 +45,7 @@ def _gammas(text: str) -> List[float]:
     return values
 
 
-def loop_setup(params: Dict[str, Any], run_dir: Path) -> 'LoopSetup':
+def loop_setup(config: RunConfig, run_dir: Path) -> 'LoopSetup':
     """Return the :class:`pbf_core.loop.LoopSetup` of a demo's parameters.
 
     Each node's values are what ``pbf demo`` writes into its ``config/<node>.yaml``
@@ -55,9 +55,9 @@ def loop_setup(params: Dict[str, Any], run_dir: Path) -> 'LoopSetup':
 
     Parameters
     ----------
-    params : dict
-        The run's parameters (``params.yaml`` of a run, or
-        :func:`pbf_tools.demo.build_params`).
+    config : RunConfig
+        The run's configuration (a run's ``params.yaml``,
+        :func:`pbf_core.run_config.read_run_config`, or :func:`pbf_tools.demo.build_params`).
     run_dir : Path
         The run directory (some node values name folders in it).
 
@@ -80,7 +80,7 @@ def loop_setup(params: Dict[str, Any], run_dir: Path) -> 'LoopSetup':
     from .params import resolve
 
     def values(name: str, module) -> Dict[str, Any]:
-        return resolve(module.PARAMS, demo.node_parameters(params, name, run_dir))
+        return resolve(module.PARAMS, demo.node_parameters(config, name, run_dir))
 
     b = values('scanner_bridge', bridge)
     p = values('sim_plant', sim)
@@ -95,14 +95,14 @@ def loop_setup(params: Dict[str, Any], run_dir: Path) -> 'LoopSetup':
                      seed=p['seed'], first_layer=b['first_layer'], end_layer=end_layer)
 
 
-def run_offline(params: Dict[str, Any], run_dir: Path, label: str = '',
+def run_offline(config: RunConfig, run_dir: Path, label: str = '',
                 reference: Optional[float] = None, out=sys.stderr) -> Dict[str, Any]:
-    """Run the loop of ``params`` into ``run_dir``; return its summary.
+    """Run the loop of ``config`` into ``run_dir``; return its summary.
 
     Parameters
     ----------
-    params : dict
-        The run's parameters, as ``pbf demo`` takes them.
+    config : RunConfig
+        The run's configuration, as ``pbf demo`` runs it.
     run_dir : Path
         New run directory (``params.yaml``, ``jobs/``, ``layers/``, ``summary.json``).
     label : str
@@ -121,10 +121,10 @@ def run_offline(params: Dict[str, Any], run_dir: Path, label: str = '',
     if (run_dir / 'layers').exists() and any((run_dir / 'layers').iterdir()):
         raise CliError(f'{run_dir / "layers"} holds files already: choose a new --out')
     run_dir.mkdir(parents=True, exist_ok=True)
-    params = demo.pin_part(params, run_dir)
-    (run_dir / 'params.yaml').write_text(yaml.safe_dump(params, sort_keys=False))
+    config = demo.pin_part(config, run_dir)
+    demo.write_run_config(run_dir, config)
     try:
-        setup = loop_setup(params, run_dir)
+        setup = loop_setup(config, run_dir)
     except ValueError as exc:
         raise CliError(str(exc)) from None
     n = setup.end_layer - setup.first_layer
@@ -195,41 +195,41 @@ def main(args: argparse.Namespace) -> int:
         base = demo.build_params(args)
     except demo.DemoError as exc:
         raise CliError(str(exc)) from None
-    run = base['run']
-    if run['open_loop']:
+    if base.open_loop:
         raise CliError('--open-loop: pbf tune always runs the open loop as its baseline')
     # As summarize_run's window: the last layer of a run shorter than control start + 10.
-    first = min(run['control_start'] + 10, run['layers'] - 1)
+    first = min(base.control_start + 10, base.layers - 1)
     at = args.at_layer if args.at_layer is not None else first
-    if not 0 <= at < run['layers']:
-        raise CliError(f'--at-layer {at} is not one of the run\'s layers 0..{run["layers"] - 1}')
+    if not 0 <= at < base.layers:
+        raise CliError(f"--at-layer {at} is not one of the run's layers 0..{base.layers - 1}")
     out_dir = Path(args.out) if args.out else Path('runs') / (
-        f'tune-{Path(run["part"]).stem}-{time.strftime("%Y%m%d-%H%M%S")}')
+        f'tune-{Path(base.part).stem}-{time.strftime("%Y%m%d-%H%M%S")}')
     out_dir = out_dir.resolve()
-    closed = [(f'gamma {g:g}', out_dir / f'gamma_{g:g}', demo.merge(base, {'silc': {'gamma': g}}))
-              for g in gammas]
-    open_run = ('open loop', out_dir / 'open_loop', demo.merge(base, {'run': {'open_loop': True}}))
+    closed = [(f'gamma {g:g}', out_dir / f'gamma_{g:g}',
+               base.with_sections({'silc': {'gamma': g}})) for g in gammas]
+    open_run = ('open loop', out_dir / 'open_loop',
+                base.with_sections({'run': {'open_loop': True}}))
     t0 = time.monotonic()
-    summaries = {name: run_offline(params, path, name) for name, path, params in closed}
+    summaries = {name: run_offline(config, path, name) for name, path, config in closed}
     # the open loop's errors are against the closed loop's y_d (as for pbf report --compare)
     ref = summaries[closed[0][0]]['reference']
     summaries[open_run[0]] = run_offline(open_run[2], open_run[1], open_run[0], reference=ref)
     runs = [open_run] + closed
     open_edge = _edge_errors(summaries['open loop'], ref, first)
     rows = [_row(name, summaries[name], ref, at, first, open_edge) for name, _, _ in runs]
-    result = {'part': run['part'], 'layers': run['layers'],
-              'control_start': run['control_start'], 'reference': ref, 'at_layer': at,
+    result = {'part': base.part, 'layers': base.layers,
+              'control_start': base.control_start, 'reference': ref, 'at_layer': at,
               'edge_errors_from_layer': first, 'out': str(out_dir), 'runs': rows,
               'run_dirs': {name: str(path) for name, path, _ in runs},
               'seconds': time.monotonic() - t0}
     (out_dir / 'tune.json').write_text(json.dumps(result, indent=1))
     if args.plot:
-        _plot(out_dir / 'tune.png', runs, summaries, ref, run['control_start'])
+        _plot(out_dir / 'tune.png', runs, summaries, ref, base.control_start)
     if args.json:
         print(json.dumps(result, indent=1))
         return 0
-    print(f'pbf tune: {run["part"]}, {run["layers"]} layers, control from layer '
-          f'{run["control_start"]}, y_d {ref:.2f} px; {result["seconds"]:.0f} s')
+    print(f'pbf tune: {base.part}, {base.layers} layers, control from layer '
+          f'{base.control_start}, y_d {ref:.2f} px; {result["seconds"]:.0f} s')
     groups = [(f'error at layer {at} [%]', REGIONS, 9),
               ('within 10 % from layer', REGIONS, 9),
               (f'edge error from layer {first}', ('RMS px', '/ open', '|e| /open'), 10),

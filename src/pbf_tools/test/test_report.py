@@ -34,8 +34,9 @@ def make_run(tmp_path: Path, name: str, closed: bool, gammas=None) -> Path:
     """
     run = tmp_path / name
     (run / 'layers').mkdir(parents=True)
-    params = {'part': 'prism', 'layers': NUM_LAYERS, 'gamma': 0.2, 'reference': REF,
-              'nominal_power': 250.0, 'control_start': START, 'open_loop': not closed}
+    params = {'run': {'part': 'prism', 'layers': NUM_LAYERS, 'control_start': START,
+                      'open_loop': not closed},
+              'common': {'nominal_power': 250.0}, 'silc': {'gamma': 0.2, 'reference': REF}}
     (run / 'params.yaml').write_text(yaml.safe_dump(params))
     part = prism_mask()
     edge = regions.edge_mask(part)
