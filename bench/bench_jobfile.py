@@ -1,6 +1,6 @@
 # Copyright 2026 PBF spatial control developers
 # SPDX-License-Identifier: Apache-2.0
-"""Benchmark of scan planning and SCAN XML job writing (issue 4).
+"""Benchmark of scan planning and SCAN XML job writing.
 
 Prints JSON lines ``{"name", "value", "unit", "baseline", "ratio"}``; every baseline is
 measured in the same command, on the half ellipsoid's largest section (layer 0; 0.1 mm
@@ -68,6 +68,7 @@ def naive_render(job):
         s += '      <Mode>' + vp.mode + '</Mode>\n'
         s += '      <LaserOnDelay>' + str(float(vp.laser_on_delay)) + '</LaserOnDelay>\n'
         s += '      <LaserOffDelay>' + str(float(vp.laser_off_delay)) + '</LaserOffDelay>\n'
+        s += '      <JumpDelay>' + str(float(vp.jump_delay)) + '</JumpDelay>\n'
         s += '      <MarkDelay>' + str(float(vp.mark_delay)) + '</MarkDelay>\n'
         s += '      <PolygonDelay>' + str(float(vp.polygon_delay)) + '</PolygonDelay>\n'
         s += '    </VelocityProfile>\n'

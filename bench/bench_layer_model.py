@@ -1,6 +1,6 @@
 # Copyright 2026 PBF spatial control developers
 # SPDX-License-Identifier: Apache-2.0
-"""Benchmark of the layer-domain model G_s = Q D_L P (issue 3).
+"""Benchmark of the layer-domain model G_s = Q D_L P.
 
 Prints JSON lines ``{"name", "value", "unit", "baseline", "ratio"}``; every baseline is
 measured in the same command. Case: the paper's steel, 0.1 x 0.1 x 0.04 mm mesh, L = 3,

@@ -1,6 +1,6 @@
 # Copyright 2026 PBF spatial control developers
 # SPDX-License-Identifier: Apache-2.0
-"""Benchmark of the simulated plant (issue 5): real-time factor, thermal and render cost.
+"""Benchmark of the simulated plant: real-time factor, thermal and render cost.
 
 Prints JSON lines ``{"name", "value", "unit", "baseline", "ratio"}``; every baseline is
 measured in the same command. Open loop at 250 W with the default :class:`PlantConfig`
@@ -22,7 +22,7 @@ Lines per part (``<part>`` = ``prism`` or ``ellipsoid``):
 * ``plant_<part>_render_us_per_frame``: rendering cost per frame in the run.
 * ``plant_<part>_thermal_ms_per_frame_vs_uniform`` and ``plant_<part>_wall_s_vs_uniform``:
   the same, baseline = the same layer on the uniform window (``z_cells='uniform'``, 25
-  cells of one layer, the previous default); ``ratio`` = the speed-up of the graded window
+  cells of one layer each); ``ratio`` = the speed-up of the graded window
   (``--no-uniform`` skips these runs).
 
 And for the renderer alone:
@@ -117,8 +117,8 @@ def bench_layer(name, part, layer, config, uniform=True):
     emit(f'plant_{name}_render_us_per_frame', res.render_time / n * 1e6, 'us',
          res.render_time / n * 1e6, 1.0)
     if uniform:
-        # baseline: the same layer on the uniform window (25 cells of one layer, the
-        # previous default), thermal cost per frame
+        # baseline: the same layer on the uniform window (25 cells of one layer each),
+        # thermal cost per frame
         ucfg = replace(config, z_cells='uniform')
         ust = plant.new_build(part, ucfg)
         ust.layer = layer

@@ -1,6 +1,6 @@
 # Copyright 2026 PBF spatial control developers
 # SPDX-License-Identifier: Apache-2.0
-"""Benchmark of the voxelizer core and the layer-end computation (issue 6).
+"""Benchmark of the voxelizer core and the layer-end computation.
 
 Prints JSON lines ``{"name", "value", "unit", "baseline", "ratio"}``; every
 baseline is measured in the same command:

@@ -1,6 +1,6 @@
 # Copyright 2026 PBF spatial control developers
 # SPDX-License-Identifier: Apache-2.0
-"""Voxelizer node capacity over DDS and layer-end latency (issue 6 benchmark).
+"""Voxelizer node capacity over DDS and layer-end latency.
 
 A voxelizer node runs in its own process (``ros2 run pbf_voxelizer voxelizer_node``); this
 process publishes, for each of a few half-ellipsoid layers (the largest one first), the

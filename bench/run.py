@@ -1,49 +1,153 @@
 # Copyright 2026 PBF spatial control developers
 # SPDX-License-Identifier: Apache-2.0
-"""Run every ``bench/bench_*.py`` in turn (``make bench``).
+"""Run the benchmarks (``make bench``) and write their figures into ``bench/README.md``.
 
-Each benchmark prints JSON lines ``{"name", "value", "unit", "baseline", "ratio"}`` on
-stdout; this runner passes them through, adds ``src/pbf_core`` to ``PYTHONPATH`` when
-``pbf_core`` is not importable, and exits non-zero if any benchmark fails. Extra arguments
-are passed to every benchmark; ``-k WORD`` runs only files whose name contains WORD.
+Every ``bench/bench_*.py`` runs in turn, sorted by name, and prints JSON lines ``{"name",
+"value", "unit", "baseline", "ratio"}`` on stdout; this runner passes them through and
+collects them. After a full run it rewrites the table between :data:`BEGIN` and :data:`END`
+in ``bench/README.md``: a header line with the machine (CPU model, cores) and the date, then
+one row per measurement, grouped by benchmark file in name order and in each file's print
+order, so that a rerun changes the figures and the header only. A benchmark added to
+``bench/`` appears without further work.
+
+``-k WORD`` runs only the files whose name contains WORD; other arguments are passed to
+every benchmark (``--quick`` to those that have it). Either leaves the README alone
+(``--readme FILE`` writes the table of that run into FILE instead). The runner adds
+``src/pbf_core`` to ``PYTHONPATH`` when ``pbf_core`` is not importable, and exits non-zero,
+without touching the README, if any benchmark fails.
 """
 
 import argparse
+import datetime
 import importlib.util
+import json
 import os
 import pathlib
+import platform
+import re
 import subprocess
 import sys
 import time
+from typing import Dict, List, Optional, Sequence
 
 BENCH_DIR = pathlib.Path(__file__).resolve().parent
 REPO = BENCH_DIR.parent
+README = BENCH_DIR / 'README.md'
+BEGIN = '<!-- bench table: written by bench/run.py, do not edit -->'
+END = '<!-- end of bench table -->'
+FIELDS = ('name', 'value', 'unit', 'baseline', 'ratio')
 
 
-def main():
+def machine() -> str:
+    """Return the CPU model and the number of cores, as one phrase."""
+    model = ''
+    try:
+        text = pathlib.Path('/proc/cpuinfo').read_text()
+        found = re.search(r'^model name\s*:\s*(.+)$', text, re.MULTILINE)
+        model = found.group(1).strip() if found else ''
+    except OSError:
+        pass
+    model = re.sub(r'\s+', ' ', model or platform.processor() or platform.machine())
+    return f'{model}, {os.cpu_count()} cores'
+
+
+def parse_lines(stdout: str) -> List[Dict[str, object]]:
+    """Return the measurement records among a benchmark's output lines."""
+    rows = []
+    for line in stdout.splitlines():
+        line = line.strip()
+        if not line.startswith('{'):
+            continue
+        try:
+            record = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(record, dict) and 'name' in record and 'value' in record:
+            rows.append(record)
+    return rows
+
+
+def _figure(value: object, digits: int) -> str:
+    if value is None:
+        return '-'
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return str(value)
+    return f'{value:.{digits}g}'
+
+
+def table(results: Dict[str, List[Dict[str, object]]], host: str, date: str) -> str:
+    """Return the README's table of ``results`` (benchmark file -> records), header first."""
+    lines = [f'Measured on {host}, {date}, by `make bench`.', '',
+             '| benchmark | measurement | value | unit | baseline | ratio |',
+             '| --- | --- | ---: | --- | ---: | ---: |']
+    for path in sorted(results):
+        for r in results[path]:
+            lines.append(f"| `{path}` | `{r['name']}` | {_figure(r.get('value'), 4)} | "
+                         f"{r.get('unit', '')} | {_figure(r.get('baseline'), 4)} | "
+                         f"{_figure(r.get('ratio'), 3)} |")
+    return '\n'.join(lines)
+
+
+def write_table(readme: pathlib.Path, text: str) -> None:
+    """Put ``text`` between the markers of ``readme`` (appended with them when absent)."""
+    old = readme.read_text() if readme.is_file() else ''
+    block = f'{BEGIN}\n{text}\n{END}'
+    if BEGIN in old and END in old:
+        head, rest = old.split(BEGIN, 1)
+        new = head + block + rest.split(END, 1)[1]
+    else:
+        new = old + ('\n' if old and not old.endswith('\n') else '') + block + '\n'
+    readme.write_text(new)
+
+
+def run_one(path: pathlib.Path, extra: Sequence[str], env: Dict[str, str]):
+    """Run one benchmark; return ``(exit code, records)``, its output passed through."""
+    print(f'# {path.name}', file=sys.stderr, flush=True)
+    t0 = time.perf_counter()
+    proc = subprocess.Popen([sys.executable, str(path)] + list(extra), cwd=str(REPO), env=env,
+                            stdout=subprocess.PIPE, text=True)
+    out = []
+    for line in proc.stdout:
+        sys.stdout.write(line)
+        sys.stdout.flush()
+        out.append(line)
+    rc = proc.wait()
+    print(f'# {path.name}: exit {rc} in {time.perf_counter() - t0:.1f} s', file=sys.stderr,
+          flush=True)
+    return rc, parse_lines(''.join(out))
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
     """Run the benchmarks; return the process exit code."""
     parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
-    parser.add_argument('-k', default='', help='only benchmarks whose file name has this')
-    args, extra = parser.parse_known_args()
+    parser.add_argument('-k', default='', help='only benchmarks whose file name has this; '
+                        'the README is left alone')
+    parser.add_argument('--readme', type=pathlib.Path, default=None,
+                        help='file to write the table into (default: bench/README.md after '
+                        'a full run with no other arguments; none otherwise)')
+    args, extra = parser.parse_known_args(argv)
+    readme = args.readme if args.readme is not None else (None if args.k or extra else README)
     env = dict(os.environ)
     if importlib.util.find_spec('pbf_core') is None:
         src = str(REPO / 'src' / 'pbf_core')
         env['PYTHONPATH'] = src + (os.pathsep + env['PYTHONPATH']
                                    if env.get('PYTHONPATH') else '')
-    failed = []
+    failed, results = [], {}
+    date = datetime.date.today().isoformat()
     for path in sorted(BENCH_DIR.glob('bench_*.py')):
         if args.k not in path.name:
             continue
-        print(f'# {path.name}', file=sys.stderr, flush=True)
-        t0 = time.perf_counter()
-        rc = subprocess.call([sys.executable, str(path)] + extra, cwd=str(REPO), env=env)
-        print(f'# {path.name}: exit {rc} in {time.perf_counter() - t0:.1f} s',
-              file=sys.stderr, flush=True)
-        if rc:
+        rc, records = run_one(path, extra, env)
+        results[path.name] = records
+        if rc or not records:
             failed.append(path.name)
     if failed:
-        print(f'# failed: {", ".join(failed)}', file=sys.stderr)
+        print(f'# failed: {", ".join(failed)}' + (f'; {readme} not written' if readme else ''),
+              file=sys.stderr)
         return 1
+    if readme is not None:
+        write_table(readme, table(results, machine(), date))
+        print(f'# table written to {readme}', file=sys.stderr)
     return 0
 
 

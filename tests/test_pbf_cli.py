@@ -1,6 +1,6 @@
 # Copyright 2026 PBF spatial control developers
 # SPDX-License-Identifier: Apache-2.0
-"""``pbf plan``, ``pbf job inspect``, ``pbf analyze`` (issue 4) and ``pbf plant-curve``."""
+"""``pbf plan``, ``pbf job inspect``, ``pbf analyze`` and ``pbf plant-curve``."""
 
 import json
 from pathlib import Path

@@ -12,6 +12,7 @@
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>pbf_interfaces</exec_depend>
   <exec_depend>pbf_core</exec_depend>
+  <exec_depend>pbf_tools</exec_depend>
 
   <test_depend>ament_flake8</test_depend>
   <test_depend>ament_pep257</test_depend>

@@ -13,91 +13,41 @@ What one layer does (:func:`simulate_layer`)
    model, :meth:`pbf_core.thermal.ThermalModel.step`, ``x(k+1) = A x(k) + B h(k) u_t(k)``
    with the model's own laser mask ``h(k)`` at ``p(k)`` (``'point'`` by default, the
    paper's), followed, when a jump lies in the interval, by laser-off cooling for exactly
-   the jump time (:meth:`pbf_core.thermal.ThermalModel.cool`: explicit sub-steps of
-   ``idle / ceil(idle / h_max)``; until this version the idle time was rounded to a number of
-   model sub-steps, which for the prism's 56-us jumps meant 100 us at 40-um cells). The
-   plant adds no physics: with no jumps the state is exactly the core model's simulation of
-   the same input (tested to 1e-9).
+   the idle time (:meth:`pbf_core.thermal.ThermalModel.cool`, sub-steps of
+   ``idle / ceil(idle / h_max)``). With no jumps the state is exactly the core model's
+   simulation of the same input.
 3. Frame ``k`` (``y_t(k+1)``) is rendered at ``p(k+1)`` by :class:`pbf_core.render.FrameRenderer`
-   from the background field of ``x(k+1)``: the top-layer temperature at ``p(k+1)``
-   (bilinear over the solid elements around it) and its gradient, plus the sub-mesh
-   Rosenthal source of the power ``u_t(k)`` along the scan direction at ``p(k+1)``.
+   from the background field: the top-layer temperature at ``p(k+1)`` (bilinear over the
+   solid elements around it) and its gradient, plus the sub-mesh Rosenthal source of the
+   power ``u_t(k)`` along the scan direction.
 4. Between layers (:func:`recoat`): the window shifts down one layer (the bottom layer joins
    the substrate boundary), a new powder layer at ambient is added and, as in the paper's
    Assumption 2, the whole window restarts at ambient (``recoat_time=None``, default). With a
-   finite ``recoat_time`` the shifted state cools for that long (backward Euler, core model)
-   instead.
+   finite ``recoat_time`` the shifted state cools for that long (backward Euler) instead.
 
 The window
 ----------
-The thermal window covers the part's footprint over all layers plus ``margin``; elements
-are ``mesh_size`` wide; in z the window covers ``window_layers`` layers (default 25 layers,
-1 mm, so that heat is carried from track to track: DESIGN.md section 9) as graded cells
-(``z_cells='graded'``, :func:`graded_cells`): the top cell is a single layer (40 um, the
-layer being scanned), the cells below it hold 2, 3, 5, 8, 6 layers, 6 cells instead of 25
-(``z_cells='uniform'`` keeps one layer per cell). A cell is solid where the
-part's section of the layer at (or just below) its centre contains the element's centre
-(the build plate, solid, below layer 0); powder is removed (``powder_mode='excluded'``:
-adiabatic part edges; loose powder conducts ~100 times less than the part). With a finite
-``recoat_time`` the graded state is shifted down one layer by spreading each cell over its
-layers and averaging back.
+The thermal window covers the part's footprint over all layers plus ``margin``; elements are
+``mesh_size`` wide; in z it covers ``window_layers`` layers (default 25, 1 mm) as graded cells
+(``z_cells='graded'``, :func:`graded_cells`: a single-layer top cell, the layer being
+scanned, over cells of 2, 3, 5, 8, 6 layers; ``'uniform'`` keeps one layer per cell). A cell
+is solid where the part's section of the layer at (or just below) its centre contains the
+element's centre (the build plate, solid, below layer 0); powder is removed
+(``powder_mode='excluded'``: adiabatic part edges).
 
-Why the background excludes the current track
----------------------------------------------
-The mesh cannot resolve the melt pool (0.2 mm elements, a whole camera period of energy
-per deposit), and the sub-mesh Rosenthal source already holds the current track's own heat.
-By linearity the plant carries the core model's state as two parts, ``x = x_bg + x_trk``:
-``x_trk`` is the response to the track the frame is on (a track ends at a jump or a turn of
-more than 10 degrees; then ``x_trk`` is folded into ``x_bg``), ``x_bg`` the response to all
-earlier tracks. The renderer gets ``x_bg`` (value and gradient at the spot), so nothing is
-counted twice; ``LayerResult.state`` and ``spot_temperature`` are the full ``x``. This
-costs two model steps per frame.
+Background and current track
+----------------------------
+The state is carried as two parts, ``x = x_bg + x_trk``: ``x_trk`` is the response to the
+track the frame is on (a track ends at a jump or a turn of more than 10 degrees; then
+``x_trk`` is folded into ``x_bg``), ``x_bg`` the response to all earlier tracks. The renderer
+gets ``x_bg``, since its Rosenthal source holds the current track's own heat;
+``LayerResult.state`` and ``spot_temperature`` are the full ``x``. Two model steps per frame.
 
-Calibration, gain, hot regions (defaults; measured, see ``test_plant.py``)
-----------------------------------------------------------------------------
-* The camera exposure is calibrated with the prism's interior background
-  (:data:`pbf_core.render.NOMINAL_INTERIOR_BACKGROUND`, 160 K; the median background of
-  prism layer 0 is 160 K with the graded default and with the uniform window): interior
-  melt-pool area at 250 W, 0.8 m/s: 42.8 px (defaults), 41.3 px (0.2 mm, 12 layers as cells
-  of 1, 2, 3, 6);
-* local gain near 250 W with the background rising with power: 0.36 px/W (defaults),
-  0.34 px/W (coarse) (200-300 W, short 3 mm tracks); at a fixed background the renderer
-  alone gives 0.24 px/W;
-* prism, 0.5 mm voxels, the jobs' default scanner delays (356 us laser off between hatch
-  tracks, :data:`pbf_core.jobfile.DEFAULT_DELAYS`), layer 0: edge 50.4 px, short-track
-  region 54.3 px, interior 42.8 px (edge / interior 1.17-1.18, short / interior 1.27, apex
-  voxel 109 px); the window's z cells hardly matter (the default ``(1, 2, 3, 5, 8, 6)``
-  1.17, the previous default with two single-layer top cells ``(1, 1, 2, 3, 5, 8, 5)``
-  1.18, uniform 25 layers 1.16) and neither does the mesh (0.1 mm: edge 49.8 px, short
-  55.0 px; 0.05 mm: 47.2 and 51.9 px). Without delays (56-us jumps) the next track starts
-  beside the previous one's still-hot end, where the split into a mesh background and a
-  moving source does not hold: edge / interior 1.48 at 0.2 mm but 7.1 at 0.1 mm (edge
-  304 px), and the z cells change it by 15 %. The delays, which any galvanometer scanner
-  has, keep the plant in the regime it resolves (``test_plant.py`` checks the 0.2 / 0.1 mm
-  agreement within 5 %). The interior and the gain do not depend on any of this;
-* half ellipsoid, 67 degree rotation: the layer mean falls as the mean track length grows
-  (rank correlation -0.8 over layers 0-4, asserted <= -0.8: layers 1 and 2, 6.6 and 7.3 mm
-  tracks, are within 0.3-0.7 px of each other and swap; the uniform window gives -0.9). The
-  paper's sentence "hotter on the longer paths" reads the other way; the plant follows the
-  physics and the issue's acceptance: shorter tracks give the previous track less time to
-  cool.
-
-Cost (``bench/bench_plant.py``, this 2-core machine; the figures of the latest run are in
-``docs/design-notes.md``, "Plant"): with the default window of six graded cells (53 x 53 x 6
-elements at 0.2 mm) about 0.21 ms of thermal step per frame (two steps of four explicit
-sub-steps, float32 on the sub-step matrix stored by diagonals, no allocation:
-:meth:`pbf_core.thermal.ThermalModel.step_sparse`; about twice that in float64,
-``dtype='float64'``, as last measured on the seven-cell window: 0.55-0.7 against 0.3 ms),
-0.15-0.19 ms of rendering (each new scan direction and sub-pixel cell costs one ~1 ms kernel
-on first use) and ~15 ms of per-layer set-up (sampling, masks, the model's assembly): a
-real-time factor (scan time / wall time) of about 1.25 on prism layer 0 (1255 frames, 0.633
-s of scan) and 1.38 on the half ellipsoid's largest layer (1884 frames, 0.949 s); the
-previous seven-cell window measured 0.97 and 0.92 in the same session. Lower when the
-machine is loaded. The first renderer of a process builds its band-signal table (~0.05 s),
-later ones share it (:class:`pbf_core.render.FrameRenderer`). What limits it: the two model
-steps per frame (the two-part state; each sub-step is a 7-diagonal product over the window's
-elements), the renderer and the Python per frame. The uniform 25-layer window takes ~1.6 ms
-per frame (float32).
+Power dependence: ``PlantConfig.absorptivity`` enters the mesh and the melt-pool source
+alike; ``absorptivity_curve`` (``'P:eta,...'``, :func:`parse_absorptivity_curve`) makes it a
+function of power in front of the conduction model; :data:`PAPER_MACHINE_CURVE` is the plant
+node's default. Why these choices, and the figures behind them: ``docs/design-notes.md``,
+"Plant" and "Plant calibration".
 
 Units: mm, s, W, K (rise over ambient).
 """

@@ -8,30 +8,17 @@ the corner shared by pixels 31 and 32 in both axes). It is made in four steps.
 
        T(x, y) = T_bg(x, y) + eta * P * G_v(x - x_s, y - y_s)
 
-   ``T_bg`` is the *background field*: the temperature of the part from the
-   mesh-level thermal model (``pbf_core.thermal``), which carries the heat left by
-   earlier tracks, the powder edges and the turnarounds. The renderer takes it as a
-   value at the spot plus a gradient (a plane over the frame), or as a full
-   64 x 64 patch. ``G_v`` is the sub-mesh moving-source term for the melt pool
-   itself, per watt absorbed: the **Rosenthal (1946) thick-plate moving point
-   source** on the surface of a semi-infinite body,
+   ``T_bg`` is the *background field*: the temperature of the part from the mesh-level
+   thermal model (``pbf_core.thermal``), which carries the heat left by earlier tracks, the
+   powder edges and the turnarounds, taken as a value at the spot plus a gradient (a plane
+   over the frame) or as a full 64 x 64 patch. ``G_v`` is the sub-mesh moving-source term
+   for the melt pool itself, per watt absorbed: the **Rosenthal (1946) thick-plate moving
+   point source** on the surface of a semi-infinite body,
 
        G_v(xi, y) = exp(-v (xi + R) / (2 alpha)) / (2 pi k R),  R = sqrt(xi^2 + y^2)
 
-   with ``xi`` along the scan direction (positive ahead of the spot). Why this
-   source: the part under the pool is millimetres deep against a pool ~0.1 mm
-   deep, so the thick-plate (3-D) solution applies, not the thin-plate one; and
-   its isotherm of rise ``dT`` has the length scale
-   ``r0 = eta P / (2 pi k (dT - T_bg))`` (``T_m - T_0`` in the usual notation,
-   with the preheat ``T_bg`` raising ``T_0``), so the pool grows with power and
-   with preheat exactly as Rosenthal scaling says. At this Peclet number
-   (``r0 v / 2 alpha`` ~ 15) the thresholded isotherm is a slender tear drop whose
-   area goes as ``r0**1.5``, i.e. as ``P**1.5``, which gives a usable local gain.
-   The Gaussian Eagar-Tsai (1983) source (``source='eagar_tsai'``) is offered:
-   it removes the point singularity under the spot, which here lies inside the
-   saturated core, and flattens the temperature peak, which is expected to lower the
-   gain (the area of a Gaussian cap grows only as ``log P``; not calibrated here); it
-   costs the same at run time (the kernel is precomputed). ``G_v`` is averaged over each pixel
+   with ``xi`` along the scan direction (positive ahead of the spot); or the Gaussian
+   Eagar-Tsai (1983) source (``source='eagar_tsai'``). ``G_v`` is averaged over each pixel
    (``supersample`` x ``supersample`` points) and cached per (velocity, direction).
 
 2. **Emission in the camera band**: the spectral radiance of a grey body,
@@ -46,46 +33,25 @@ the corner shared by pixels 31 and 32 in both axes). It is made in four steps.
    electron, 255 DN at full well for 0 dB), clipped to 0..255 and rounded.
 
 4. **Noise**, all from a ``numpy.random.Generator``: shot noise (Poisson, in its
-   Gaussian form ``var = N_e``) and read noise (Gaussian, electrons), frame-to-frame
-   jitter of the absorbed power (log-normal; powder packing, absorptivity) and of
-   the pool position (whole pixels; scanner jitter), and occasional spatter blobs
-   (Gaussian spots of random size and brightness anywhere in the frame). Shot and
-   read noise take a window of a standard-normal bank drawn once per renderer from
-   its own seeded generator, at an offset drawn from the caller's generator: this saves
-   the ~40 us a fresh draw of 4096 normals costs (a frame takes ~70 us in all).
+   Gaussian form ``var = N_e``) and read noise (Gaussian, electrons; a window of a
+   standard-normal bank drawn once per renderer, at an offset drawn from the caller's
+   generator), frame-to-frame jitter of the absorbed power (log-normal; powder packing,
+   absorptivity) and of the pool position (whole pixels; scanner jitter), and occasional
+   spatter blobs (Gaussian spots of random size and brightness anywhere in the frame).
 
-Calibration. The only free constant of the chain is the exposure (equivalently
-the camera aperture, which the paper re-adjusts between its experiments). The
-default exposure (:data:`DEFAULT_EXPOSURE`) is the one :func:`calibrate_exposure`
-finds so that the noise-free melt-pool area (pixels ``>= 100``, the convention
-of :mod:`pbf_core.meltpool`) is 40 px at 250 W, 0.8 m/s with the interior
-background rise :data:`NOMINAL_INTERIOR_BACKGROUND` (the track-to-track heat the
-plant's thermal model gives in the prism interior). With the defaults below:
+Calibration: the exposure (equivalently the camera aperture) is the chain's only free
+constant. :data:`DEFAULT_EXPOSURE` is the one :func:`calibrate_exposure` finds so that the
+noise-free melt-pool area (pixels ``>= 100``, the convention of :mod:`pbf_core.meltpool`) is
+40 px at 250 W, 0.8 m/s on the interior background :data:`NOMINAL_INTERIOR_BACKGROUND`.
+Constants: the thermal model's steel (``pbf_core.thermal.STEEL``), absorptivity 0.35,
+emissivity 0.35 at 0.9 um, a camera after the Basler acA2000-165um, optics NA 0.01,
+transmission 0.05, ambient 293.15 K. Their sources and the resulting area and gain:
+``docs/design-notes.md``, "Renderer".
 
-* area at 250 W, 0.8 m/s, interior background (160 K): 40 px noise-free, 42 px mean
-  with the default noise and jitter (sd ~4 px). The threshold isotherm is a rise of
-  about 2140 K (2430 K absolute; saturation at 2830 K): a point source overstates the
-  peak temperature since it has no latent heat, Marangoni flow or evaporation, so the
-  threshold sits above the melting point; the melting isotherm encloses ~80 px;
-* local gain at a *fixed* background, 200-300 W: 0.22 px/W noise-free, 0.24 px/W for the
-  noisy mean (measured; ``test_render.py`` checks > 0.18). In the plant the background
-  itself rises with power (it is the model's field, linear in P), which gives the
-  plant's gain of about 0.3 px/W near 250 W (see :mod:`pbf_core.plant`).
-
-Constants and sources: the pool uses the thermal model's steel (the paper's Section IV,
-``pbf_core.thermal.STEEL``): conductivity 33.5 W/(m K), alpha = 6.0e-6 m^2/s (density
-7900 kg/m^3, specific heat 706.8 J/(kg K)), so the sub-mesh source and the mesh agree;
-absorptivity 0.35 for both (316L at 1.06 um in conduction mode is 0.3-0.5: Trapp et al.,
-Appl. Mater. Today 9, 2017);
-emissivity 0.35 at 0.9 um (liquid steel); camera after the Basler acA2000-165um
-(CMOSIS CMV2000: full well ~10.5 ke-, read noise ~13 e-, QE ~0.3 at 875 nm);
-optics NA 0.01, transmission 0.05 (beam splitter, filters). Ambient 293.15 K.
-
-Frame axes. ``orientation='machine'`` (default): columns run along +x and rows
-along +y of the machine, so the pool's tail points against the scan direction
-(a coaxial camera looks through the scanner, its image does not turn with the
-track). ``orientation='scan'``: columns run along the scan direction and rows
-90 degrees counter-clockwise of it, so the pool always has the same shape.
+Frame axes. ``orientation='machine'`` (default): columns run along +x and rows along +y of
+the machine, so the pool's tail points against the scan direction (a coaxial camera looks
+through the scanner, its image does not turn with the track). ``orientation='scan'``: columns
+run along the scan direction and rows 90 degrees counter-clockwise of it.
 
 Units: positions mm, velocities mm/s, power W, temperatures K rise over ambient
 (the project's convention), gradients K/mm.

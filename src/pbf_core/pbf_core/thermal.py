@@ -1,4 +1,4 @@
-r"""Finite-difference conduction model of the paper, Section II (Eq. Heat_FD, Eq. system).
+"""Finite-difference conduction model of the paper, Section II (Eq. Heat_FD, Eq. system).
 
 Units: mm, s, W, J, K; temperatures are rises above ambient (ambient = substrate = 0).
 
@@ -18,68 +18,35 @@ layer of the window and ``d3 = L - 1`` the top layer, the one being scanned. The
 Boundaries: adiabatic on the sides and on the top surface; at the bottom the substrate
 temperature 0 sits one ``dz`` below the centre of the bottom element (the layer that left the
 window "becomes part of the bottom boundary", Fig. const), which is Eq. Heat_FD with
-``T_{d1, d2, 0} = 0``. The window therefore behaves like a slab of effective depth
-``H = (L + 1/2) dz`` (Dirichlet at depth H, adiabatic top). ``bottom='adiabatic'`` closes
-that face too (energy tests, semi-infinite-solid checks, the fast-cooling study).
+``T_{d1, d2, 0} = 0``: a slab of effective depth ``H = (L + 1/2) dz``. ``bottom='adiabatic'``
+closes that face too (energy tests, semi-infinite-solid checks, the fast-cooling study).
 
-Graded mesh (``thickness``)
----------------------------
-The cells may have their own thicknesses in z (bottom first), e.g. one 40-um top layer and
-cells growing ~1.6x below it (:func:`pbf_core.plant.graded_cells`). The explicit sub-step is
-set by the thinnest cell that has thin neighbours, so a single thin top layer over thicker
-cells needs about half the sub-steps of a uniform 40-um mesh, with several times fewer
-states. A uniform ``thickness`` is the uniform mesh (tested). Measured: a 19-layer slab as
-cells of 1, 2, 3, 5, 8 layers has its slowest mode within 1.1 % and its top temperature
-1-10 ms after a pulse within 3.5 % of the uniform 19-layer slab.
+Cells may have their own thicknesses in z (``thickness``, bottom first; e.g. one 40-um top
+layer over cells growing ~1.6x, :func:`pbf_core.plant.graded_cells`); a uniform ``thickness``
+is the uniform mesh. Each element is solid or powder (``mask``, per layer); powder is a
+low-conductivity material (``powder_mode='material'``) or removed (``'excluded'``: zero
+capacity and conductance, the laser deposits nothing on it). The face conductance between two
+elements is the harmonic mean of their conductivities, ``k_face * area / distance``.
 
-:meth:`ThermalModel.step_sparse` is :meth:`ThermalModel.step` without the input checks, for
-a mask given by its non-zero entries, into caller-owned scratch (no allocation per sub-step).
-A float32 state (and ``work``) runs the same sub-steps in single precision on the sub-step
-matrix stored by diagonals (the 7-point stencil's offsets ``0, +-1, +-N1, +-N1 N2``; no
-index gathers, half the bytes): about twice as fast as the float64 CSR product, ~1e-7
-relative rounding per sub-step (tested against :meth:`ThermalModel.step` to 1e-5). Float64
-states take the CSR path, the exact arithmetic of :meth:`ThermalModel.step`.
-
-Materials and powder
---------------------
-Each element is solid or powder (``mask``, per layer). Powder is either a low-conductivity
-material (``powder_mode='material'``) or removed from the model (``'excluded'``: zero
-capacity and conductance, it stays at 0, the laser deposits nothing on it). Between two
-elements the face conductance is the harmonic mean of their conductivities (the series
-resistance of two half elements), ``k_face * area / distance``.
-
-Time discretisation (why explicit sub-steps)
---------------------------------------------
+Time discretisation
+-------------------
 ``scheme='explicit'`` (default): forward-Euler sub-steps of ``h = dt / m``, with ``m`` the
-smallest integer such that ``h <= min_e C_e / sum_f G_ef``. That bound makes every entry of
-the sub-step matrix ``S = I + h C^-1 G`` non-negative, which gives, for any mesh and sample
-rate:
-
-* stability (``||S||`` in the energy-weighted 1-norm is ``<= 1``);
-* positivity: ``A = S^m >= 0`` and ``B >= 0`` entrywise, so ``D_L >= 0`` as Theorem 3 needs,
-  and the truncation bounds of :mod:`pbf_core.layer_model` hold;
-* exact energy conservation when every face is adiabatic (``1^T G = 0``);
-* accuracy: first order in ``h`` with ``h`` at the diffusive limit (``h ~ dx^2``), so the
-  time error is of the order of the spatial one (``O(dx^2)`` overall, checked against the
-  point-source solution). Measured on the paper's mesh (0.1 x 0.1 x 0.04 mm, 2 kHz, m = 5):
-  the element-scale pulse response is within ~14 % of the time-converged one and the error
-  halves each time ``substeps`` doubles; the slowest mode of an ``L = 3`` window decays ~3 %
-  fast (``h lambda / 2``), of ``L = 20`` within 0.1 %. Pass ``substeps`` (a multiple of
-  :attr:`ThermalModel.min_substeps`) for more. A single backward-Euler step per sample would
-  be stable too but under-predicts that decay by ~16 % (``L = 3``) and the pulse response by
-  ~40-75 %.
-
+smallest integer such that ``h <= min_e C_e / sum_f G_ef``, so that every entry of the
+sub-step matrix ``S = I + h C^-1 G`` is non-negative: stable, positive (``A, B, D_L >= 0``),
+energy-conserving with adiabatic faces, first order in ``h`` at the diffusive limit. Pass
+``substeps`` (a multiple of :attr:`ThermalModel.min_substeps`) for more.
 ``scheme='implicit'``: backward Euler with ``m`` sub-steps (default 1), a sparse LU of
-``C - h G``; unconditionally stable, positive (M-matrix inverse), conserving, first order in
-time. Use it when ``dx`` is so fine that the explicit ``m`` gets large.
+``C - h G``; unconditionally stable, positive, conserving, first order in time.
 
-The input is held over the sample period (zero-order hold, laser on during ``[n, n+1) dt``):
-``u_t(n)`` is the laser power [W]; ``absorptivity`` of it enters the top layer, spread by the
-mask ``h(n)`` (Eq. ut2u; ``h`` sums to 1). One sample period is
-``x(n+1) = A x(n) + B h(n) u_t(n)`` with ``A = S^m`` and ``B = sum_s S^s h C^-1 eta`` (explicit).
-``A`` and ``B`` are exposed as :class:`scipy.sparse.linalg.LinearOperator` (applied by ``m``
-sparse products or ``m`` LU solves); :meth:`ThermalModel.sparse_A` and
-:meth:`ThermalModel.sparse_B` assemble them when needed (explicit: exactly, still sparse).
+The input is held over the sample period (zero-order hold): ``u_t(n)`` is the laser power
+[W]; ``absorptivity`` of it enters the top layer, spread by the mask ``h(n)`` (Eq. ut2u; ``h``
+sums to 1). One sample period is ``x(n+1) = A x(n) + B h(n) u_t(n)`` with ``A = S^m`` and
+``B = sum_s S^s h C^-1 eta`` (explicit), exposed as
+:class:`scipy.sparse.linalg.LinearOperator`; :meth:`ThermalModel.sparse_A` and
+:meth:`ThermalModel.sparse_B` assemble them when needed. :meth:`ThermalModel.step_sparse` is
+:meth:`ThermalModel.step` without the input checks, into caller-owned scratch; with a float32
+state it runs on the sub-step matrix stored by diagonals. Accuracy and speed figures:
+``docs/design-notes.md``, "Thermal model".
 """
 
 from __future__ import annotations

@@ -36,10 +36,10 @@ shape, or a data length that does not match height x step), ``out_of_range``
 ``after_finish`` (frame added after :meth:`LayerAccumulator.finish`).
 
 Out-of-order policy: an out-of-order frame is *rejected* even when its sample
-was never seen (it is counted and reported, never averaged in, as issue 6
-asks). On the reliable, keep-all ``/pbf/melt_pool`` topic frames of one
-publisher arrive in order, so an out-of-order frame means a second or replayed
-source whose data cannot be trusted; its sample stays missing.
+was never seen (it is counted and reported, never averaged in). On the reliable,
+keep-all ``/pbf/melt_pool`` topic frames of one publisher arrive in order, so an
+out-of-order frame means a second or replayed source whose data cannot be trusted;
+its sample stays missing.
 """
 
 import array

@@ -25,8 +25,8 @@ def _frames(config, power):
 
 def test_absorptivity_is_absorbed_power_in_mesh_and_pool_alike():
     # Only the absorbed power eta P enters the physics: doubling eta and halving P must give
-    # the very same frames (0.7 = 2 x 0.35 and 125 = 250 / 2 exactly in binary). Until this
-    # version the plant's absorptivity reached the mesh only, the pool kept 0.35.
+    # the very same frames (0.7 = 2 x 0.35 and 125 = 250 / 2 exactly in binary): the plant's
+    # absorptivity reaches the mesh and the melt-pool source alike.
     doubled = replace(COARSE, absorptivity=0.7)
     assert doubled.render.pool.absorptivity == 0.7
     assert COARSE.render.pool.absorptivity == 0.35

@@ -69,7 +69,7 @@ def test_a_live_gain_change_is_used_and_recorded(silc):
         before = files[layer].filled()
         step = files[layer + 1].filled() - before
         np.testing.assert_allclose(step[part], gamma * (40.0 - y[part]), atol=1e-4)
-    # a file written before the gain was kept reads as NaN
+    # a file without the gain reads as NaN
     old = layers / 'old.npz'
     with np.load(run_files.power_npz_path(layers, 1)) as z:
         np.savez(old, **{k: z[k] for k in z.files if k != 'gamma'})

@@ -36,7 +36,7 @@ def test_the_locks_are_shared_by_every_user(tmp_path):
     lock.release()
     assert stat.S_IMODE(locks.stat().st_mode) == 0o1777
     assert stat.S_IMODE((locks / 'domain_150.lock').stat().st_mode) == 0o666
-    # a folder an older version made with the umask's mode is opened up by its owner
+    # a folder made with the umask's mode is opened up by its owner
     older = tmp_path / 'older'
     older.mkdir(mode=0o755)
     procs.allocate_domain(older, range(150, 151)).release()
