@@ -8,6 +8,8 @@ The helpers build the profiles the tools need at run time (from command-line fla
 the publishers found in the graph, from the profiles stored in a bag) out of these names.
 """
 
+import threading
+import time
 from typing import Iterable, List, Optional
 
 from rclpy.duration import Duration
@@ -35,8 +37,12 @@ LATCHED_QOS = QoSProfile(
 #: Longest wait [s] of :func:`publish_acked` for every matched reader to acknowledge.
 ACK_TIMEOUT = 5.0
 
+#: Longest single wait [s] of :func:`publish_acked` when a stop can interrupt it.
+ACK_SLICE = 0.05
 
-def publish_acked(publisher, msg, logger=None, timeout: float = ACK_TIMEOUT) -> bool:
+
+def publish_acked(publisher, msg, logger=None, timeout: float = ACK_TIMEOUT,
+                  stop: Optional[threading.Event] = None) -> bool:
     """Publish ``msg`` and wait (bounded) until every matched reliable reader has it.
 
     A writer of the latched per-layer topics keeps one sample (:data:`LATCHED_QOS`): the
@@ -52,11 +58,14 @@ def publish_acked(publisher, msg, logger=None, timeout: float = ACK_TIMEOUT) -> 
     publisher : rclpy.publisher.Publisher
         A reliable publisher.
     msg : object
-        The message (or serialized bytes).
+        The message (or serialized bytes); None only waits.
     logger : optional
         Gets a warning when some reader has not acknowledged within ``timeout``.
     timeout : float
         Longest wait [s].
+    stop : threading.Event, optional
+        Ends the wait early once set (a node stopping): the wait is then made in slices of
+        :data:`ACK_SLICE` s, and a stop returns False without a warning.
 
     Returns
     -------
@@ -65,7 +74,18 @@ def publish_acked(publisher, msg, logger=None, timeout: float = ACK_TIMEOUT) -> 
     """
     if msg is not None:
         publisher.publish(msg)
-    acked = publisher.wait_for_all_acked(Duration(seconds=timeout))
+    if stop is None:
+        acked = publisher.wait_for_all_acked(Duration(seconds=timeout))
+    else:
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            acked = publisher.wait_for_all_acked(
+                Duration(seconds=max(0.0, min(ACK_SLICE, left))))
+            if acked or stop.is_set():
+                return bool(acked)
+            if left <= ACK_SLICE:
+                break
     if not acked and logger is not None:
         logger.warning(f'{publisher.topic_name}: a subscriber has not acknowledged within '
                        f'{timeout:g} s')

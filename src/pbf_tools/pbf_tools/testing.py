@@ -7,11 +7,17 @@ Every node test runs its nodes in a private rclpy Context on a ROS domain of its
 SingleThreadedExecutor together with a peer node that feeds and watches them
 (:class:`RosHarness`); every wait is a bounded ``spin_once`` loop
 (:meth:`RosHarness.spin_until`). :func:`record_log` replaces a node's logger by a
-:class:`LogRecorder`, so that a test can check what the node logged.
+:class:`LogRecorder`, so that a test can check what the node logged. A node under test can
+also run as a process of its own, started with ``ros2 run`` (:class:`NodeProcess`).
 """
 
 from contextlib import contextmanager
+import os
+import re
+import signal
+import subprocess
 import sys
+import threading
 import time
 from typing import Any, Callable, Iterator, List, Optional, Tuple
 
@@ -23,6 +29,7 @@ from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerOptions
 
 from .procs import allocate_domain, DomainLock
+from .ros2cli.testing import ros2_cmd, ros2_env
 
 
 class LogRecorder:
@@ -195,3 +202,103 @@ class RosHarness:
         for node in (reversed(self.nodes) if self.close_reversed else self.nodes):
             node.destroy_node()
         self.context.try_shutdown()
+
+
+class NodeProcess:
+    """A node started as a user does (the workspace's ``ros2 run``), its output collected.
+
+    The process runs in a session of its own with stdout and stderr merged into one pipe,
+    read by a thread into :attr:`lines`, so that a test can wait for a log line as
+    evidence of where the node is (:meth:`wait_for`) and then signal it (:meth:`stop`).
+
+    Parameters
+    ----------
+    package, executable : str
+        What ``ros2 run`` starts.
+    params : dict
+        ROS parameters (``-p name:=value``, the value as YAML).
+    domain_id : int
+        ROS_DOMAIN_ID of the process.
+    env : dict, optional
+        Extra environment variables.
+
+    Attributes
+    ----------
+    lines : list of str
+        The output lines so far.
+    """
+
+    def __init__(self, package: str, executable: str, params: dict, domain_id: int,
+                 env: Optional[dict] = None) -> None:
+        args = ['--ros-args']
+        for key, value in params.items():
+            text = ('true' if value else 'false') if isinstance(value, bool) else str(value)
+            args += ['-p', f'{key}:={text}']
+        full_env = ros2_env(domain_id)
+        full_env.update(env or {})
+        self.lines: List[str] = []
+        self._cond = threading.Condition()
+        self.popen = subprocess.Popen(
+            ros2_cmd('run', package, executable, *args), env=full_env,
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+            text=True, start_new_session=True)
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        for line in self.popen.stdout:
+            with self._cond:
+                self.lines.append(line.rstrip('\n'))
+                self._cond.notify_all()
+        with self._cond:
+            self._cond.notify_all()
+
+    @property
+    def output(self) -> str:
+        """Return the output so far."""
+        with self._cond:
+            return '\n'.join(self.lines)
+
+    def wait_for(self, pattern: str, timeout: float) -> Optional[str]:
+        """Return the first output line matching the regular expression (None on timeout)."""
+        regex = re.compile(pattern)
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while True:
+                for line in self.lines:
+                    if regex.search(line):
+                        return line
+                left = deadline - time.monotonic()
+                if left <= 0 or (self.popen.poll() is not None and not self._reader.is_alive()):
+                    return None
+                self._cond.wait(min(left, 0.1))
+
+    def stop(self, *signals: int, timeout: float = 10.0) -> Tuple[Optional[int], float]:
+        """Send ``signals`` in turn, wait for the exit; return (exit code, seconds taken).
+
+        The time runs from the first signal to the exit; the exit code is None when the
+        process outlived ``timeout`` (it is then killed).
+        """
+        t0 = time.monotonic()
+        for sig in signals:
+            try:
+                os.kill(self.popen.pid, sig)
+            except ProcessLookupError:
+                break
+        try:
+            code = self.popen.wait(timeout)
+        except subprocess.TimeoutExpired:
+            code = None
+        seconds = time.monotonic() - t0
+        self.close()
+        return code, seconds
+
+    def close(self) -> None:
+        """Kill the process (and its session) if it still runs; collect its output."""
+        if self.popen.poll() is None:
+            try:
+                os.killpg(self.popen.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            self.popen.wait(10.0)
+        self._reader.join(10.0)
