@@ -252,6 +252,11 @@ def test_ctrl_c_leaves_no_process_and_a_readable_bag(tmp_path, sig):
     info = bag.bag_info(str(run_dir / 'bag'))
     assert {t.name for t in info.topics} >= {'/pbf/job', '/pbf/melt_pool'}
     assert (run_dir / 'report' / 'index.html').is_file()
+    # every node stopped on the demo's SIGINT, wherever it was, with its one line
+    for name in ('silc', 'voxelizer', 'sim_plant', 'scanner_bridge'):
+        text = (run_dir / 'logs' / f'{name}.log').read_text()
+        assert 'Traceback' not in text, text
+        assert text.count('stopped (SIGINT): ') == 1, text
 
 
 def test_a_killed_demo_leaves_no_process_behind(tmp_path):

@@ -37,13 +37,17 @@ class Capture:
         ``throttle`` True for messages that may repeat at the frame rate.
     reconnect_initial, reconnect_max : float
         First and longest wait between reconnection attempts [s] (doubling).
+    stop_event : threading.Event, optional
+        Ends the loop once set (default an event of its own, set by :meth:`stop`); a node
+        gives its worker's (:class:`pbf_tools.worker.Worker`), which runs :meth:`run`.
     """
 
     def __init__(self, source: FrameSource, framer: Framer,
                  publish_frame: Callable[[int, int, Frame], None],
                  publish_done: Callable[[LayerClosed], None],
                  log: Callable[[str, str, bool], None], reconnect_initial: float = 0.5,
-                 reconnect_max: float = 10.0) -> None:
+                 reconnect_max: float = 10.0,
+                 stop_event: Optional[threading.Event] = None) -> None:
         self.source = source
         self.framer = framer
         self.publish_frame = publish_frame
@@ -52,7 +56,7 @@ class Capture:
         self.reconnect_initial = reconnect_initial
         self.reconnect_max = reconnect_max
         self.lock = threading.Lock()
-        self.stop_event = threading.Event()
+        self.stop_event = stop_event if stop_event is not None else threading.Event()
         self.armed_event = threading.Event()
         self.connected = True
         self.losses = 0
@@ -91,7 +95,11 @@ class Capture:
     # ------------------------------------------------------------------ loop
 
     def run(self) -> None:
-        """Grab until stopped (the thread's body); an unexpected error is logged, not fatal."""
+        """Grab until stopped (the thread's body); an unexpected error is logged, not fatal.
+
+        Every wait of the loop is at most :data:`POLL`, so it ends within about that long
+        (plus one frame's publishing) of the stop event.
+        """
         while not self.stop_event.is_set():
             try:
                 self._step()
@@ -194,6 +202,13 @@ class Capture:
             self.log('info', f'reconnected to {self.source.describe()} after {attempt} '
                      'attempt(s)', False)
             return
+
+    def unfinished(self) -> Optional[str]:
+        """Return ``'layer 3 unfinished: 412 of 2000 frames sent'`` while armed, else None."""
+        cur = self.framer.current
+        if cur is None:
+            return None
+        return f'layer {cur.layer} unfinished: {cur.sent} of {cur.expected} frames sent'
 
     def latency(self) -> dict:
         """Return capture-to-publish latency statistics [s] (mean, max, count)."""

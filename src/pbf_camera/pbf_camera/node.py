@@ -10,7 +10,10 @@ arrive while not armed are counted and dropped with a throttled warning.
 Sources (``source``): ``pylon`` (Basler cameras through pypylon, also pylon's emulation
 with ``PYLON_CAMEMU``), ``opencv`` (a V4L2 device or a video file) and ``folder`` (image
 files in name order, optionally with a CSV of per-frame x, y, power). The grabbing, framing
-and reconnection run in a capture thread (:mod:`pbf_camera.capture`); the framing rules are
+and reconnection run in the node's worker thread (:mod:`pbf_camera.capture` run by a
+:class:`pbf_tools.worker.Worker`), so the executor serves jobs and parameter services
+whatever the camera does; a stop ends the armed layer without its LayerDone and says how
+many of its frames were sent. The framing rules are
 :class:`pbf_camera.framing.Framer`. A source that cannot be opened as configured (wrong
 serial number, unsupported pixel format, unreadable folder) is a one-line start-up error.
 """
@@ -23,6 +26,7 @@ from pbf_tools import qos
 from pbf_tools.conversions import frame_msg
 from pbf_tools.noderun import run_node
 from pbf_tools.params import declare, Param
+from pbf_tools.worker import Worker
 from rclpy.node import Node
 from rclpy.time import Time
 
@@ -133,15 +137,17 @@ class CameraNode(Node):
         self.frame_pub = self.create_publisher(MeltPoolFrame, 'pbf/melt_pool', qos.STREAM_QOS)
         self.done_pub = self.create_publisher(LayerDone, 'pbf/layer_done', qos.LATCHED_QOS)
         self.framer = Framer(v['frame_timeout'], v['start_timeout'])
+        self.worker = Worker(self, 'camera_capture')
         self.capture = Capture(self.source, self.framer, self.publish_frame, self.publish_done,
-                               self.log, v['reconnect_initial'], v['reconnect_max'])
+                               self.log, v['reconnect_initial'], v['reconnect_max'],
+                               stop_event=self.worker.stop_event)
         self.add_post_set_parameters_callback(self._on_params_set)
         self.create_subscription(LayerJob, 'pbf/job', self.on_job, qos.LATCHED_SUB_QOS)
         settings = getattr(self.source, 'settings', None)
         self.get_logger().info(f'{self.source.describe()}'
                                + (f', {settings}' if settings else '')
                                + f', ROI {v["roi_width"]}x{v["roi_height"]}')
-        self.capture.start()
+        self.worker.submit('capture', self.capture.run)
 
     def _on_params_set(self, changes) -> None:
         for change in changes:
@@ -185,15 +191,24 @@ class CameraNode(Node):
         done = LayerDone(layer=closed.layer, samples_sent=closed.samples_sent,
                          job_sha256=closed.job_sha256)
         done.header.stamp = self.get_clock().now().to_msg()
-        qos.publish_acked(self.frame_pub, None, self.get_logger())
-        qos.publish_acked(self.done_pub, done, self.get_logger())
+        stop = self.worker.stop_event
+        qos.publish_acked(self.frame_pub, None, self.get_logger(), stop=stop)
+        qos.publish_acked(self.done_pub, done, self.get_logger(), stop=stop)
+
+    def stop_work(self) -> Optional[str]:
+        """Stop the capture loop at its next safe point; return the armed layer's account."""
+        worker = getattr(self, 'worker', None)
+        if worker is None:
+            return None
+        worker.stop()
+        return self.capture.unfinished()
 
     def destroy_node(self) -> None:
-        """Stop the capture thread and release the camera, then destroy the node."""
-        capture = getattr(self, 'capture', None)
-        if capture is not None:
-            capture.stop()
-        elif getattr(self, 'source', None) is not None:
+        """Stop the capture loop and release the camera, then destroy the node."""
+        worker = getattr(self, 'worker', None)
+        if worker is not None:
+            worker.stop()
+        if getattr(self, 'source', None) is not None:
             self.source.close()
         super().destroy_node()
 

@@ -115,6 +115,7 @@ class ScannerBridge(Node):
         self.job_dir.mkdir(parents=True, exist_ok=True)
         self.last_good = np.full(self.grid.num_voxels, v['nominal_power'])
         self.next_layer = v['first_layer']
+        self.last_done: Optional[int] = None
         self._plan = None
         self._timer = None
         self.pub = self.create_publisher(LayerJob, 'pbf/job', qos.LATCHED_QOS)
@@ -188,6 +189,8 @@ class ScannerBridge(Node):
 
     def on_done(self, msg: LayerDone) -> None:
         """Start the wait for the next table once a layer has been run."""
+        if msg.layer + 1 == self.next_layer:
+            self.last_done = int(msg.layer)
         timeout = self.values['table_timeout']
         if msg.layer + 1 != self.next_layer or timeout <= 0 or self.next_layer >= self.end_layer:
             return
@@ -240,6 +243,18 @@ class ScannerBridge(Node):
             self._plan = plan_layer(self.part, self.next_layer, self.scan, self.grid)
         else:
             self.get_logger().info(f'all {self.end_layer} layers written')
+
+    def stop_work(self) -> Optional[str]:
+        """Return where the build is (the node has no long work: a job is written at once)."""
+        written = self.next_layer - 1
+        if written < self.values['first_layer']:
+            return None
+        if self.last_done != written:
+            return f'layer {written}: its job is published, its LayerDone not yet in'
+        if self.next_layer < self.end_layer:
+            return (f'layer {self.next_layer} unfinished: no job written yet (waiting for its '
+                    'power table)')
+        return None
 
 
 def main(args=None) -> None:

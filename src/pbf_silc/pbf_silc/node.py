@@ -5,6 +5,13 @@ messages and parameters and keeps the controller's state on disk. After every ac
 the state (table, reference, last layer) is written atomically to ``state_dir`` *before*
 the table is published; on start the node reloads it and republishes the table it holds,
 so a node killed between or during layers resumes with the same next table.
+
+Each accepted map's update (the law, the state save, the table's file and message) runs in
+the node's worker thread (:class:`pbf_tools.worker.Worker`), so that its parameter services
+answer during it. The map callback takes the live gain and the table's stamp before it
+hands the update over: a parameter change stamped before a table was in effect for it, as
+``pbf replay`` assumes. A stop during an update publishes nothing of it and saves no state:
+the restarted node learns from the same (latched) map again.
 """
 
 import math
@@ -19,6 +26,7 @@ from pbf_tools import qos
 from pbf_tools.conversions import float32_field, grid_from_msg, power_table_msg
 from pbf_tools.noderun import run_node
 from pbf_tools.params import declare, Param
+from pbf_tools.worker import Job, Worker
 from rclpy.node import Node
 
 
@@ -84,6 +92,7 @@ class SilcNode(Node):
             self.output_dir.mkdir(parents=True, exist_ok=True)
         self.controller = SilcController.resume(self.state_dir, self.config)
         self.pub = self.create_publisher(PowerTable, 'pbf/power_table', qos.LATCHED_QOS)
+        self.worker = Worker(self, 'silc_updates')
         self.sub = self.create_subscription(VoxelMap, 'pbf/voxel_map', self.on_map,
                                             qos.LATCHED_SUB_QOS)
         st = self.controller.state
@@ -107,12 +116,16 @@ class SilcNode(Node):
             d.update(gamma=v['gamma'], max_change=v['max_change'],
                      lowpass_sigma=v['lowpass_sigma'])
             self.config = SilcConfig.from_dict(d)
-            self.controller.config = self.config
         return self.config
 
-    def on_map(self, msg: VoxelMap) -> None:
-        """Learn the next table from one layer's voxel map."""
-        self._tunable_config()
+    def on_map(self, msg: VoxelMap) -> Optional[Job]:
+        """Check one layer's voxel map and hand its update to the worker; return that job.
+
+        The live configuration and the table's stamp are taken here, in the executor
+        thread, which also runs the parameter callbacks.
+        """
+        config = self._tunable_config()
+        stamp = self.get_clock().now().to_msg()
         grid = grid_from_msg(msg.grid)
         values = float32_field(msg.values)
         counts = np.frombuffer(msg.counts, dtype=np.uint32) if len(msg.counts) else None
@@ -120,41 +133,70 @@ class SilcNode(Node):
             self.get_logger().error(
                 f'voxel map of layer {msg.layer} rejected: {values.size} values but '
                 f'{counts.size} counts')
-            return
+            return None
         part = counts > 0 if counts is not None else None
-        update = self.controller.update(int(msg.layer), values, grid, part)
+        return self.worker.submit(f'layer {msg.layer}', self.learn, int(msg.layer), values,
+                                  grid, part, config, stamp)
+
+    def learn(self, layer: int, values: np.ndarray, grid, part: Optional[np.ndarray],
+              config: SilcConfig, stamp) -> None:
+        """Update the controller from a map, save the state, publish the table (worker)."""
+        self.controller.config = config
+        update = self.controller.update(layer, values, grid, part)
         if not update.accepted:
-            self.get_logger().warning(f'voxel map of layer {msg.layer} rejected: '
-                                      f'{update.reason}')
+            self.get_logger().warning(f'voxel map of layer {layer} rejected: {update.reason}')
+            return
+        if self.worker.stopping:
             return
         self.controller.save(self.state_dir)
         table = update.table
-        self.save_table(table, update.reference)
-        self.publish(table)
+        self.save_table(table, update.reference, config.gamma)
+        self.publish(table, stamp)
+        if self.worker.stopping:
+            return
         ref = 'unknown' if update.reference is None else f'{update.reference:.2f}'
         self.get_logger().info(
-            f'layer {msg.layer}: {update.num_measured} voxels, y_d {ref}, '
+            f'layer {layer}: {update.num_measured} voxels, y_d {ref}, '
             f'rms error {update.error_rms:.2f}, max change {update.max_abs_change:.2f} W, '
             f"{'control' if update.controlled else 'open loop'} -> table for layer "
             f'{table.layer}' + (f' ({update.note})' if update.note else ''))
 
-    def save_table(self, table, reference) -> None:
+    def save_table(self, table, reference, gamma: Optional[float] = None) -> None:
         """Write ``power_<layer>.npz`` of a table to ``output_dir`` (if one is set)."""
         if self.output_dir is None or table.grid is None:
             return
         run_files.save_power_npz(
             run_files.power_npz_path(self.output_dir, table.layer), table.power, table.layer,
             table.grid, table.nominal_power, table.min_power, table.max_power,
-            reference=reference, gamma=self.config.gamma)
+            reference=reference, gamma=self.config.gamma if gamma is None else gamma)
 
-    def publish(self, table) -> None:
-        """Publish a core power table."""
+    def publish(self, table, stamp=None) -> None:
+        """Publish a core power table (stamped now unless ``stamp`` is given)."""
         if table.grid is None:
             return
         qos.publish_acked(self.pub, power_table_msg(
             table.layer, table.grid, table.message_power(), table.nominal_power,
-            table.min_power, table.max_power, stamp=self.get_clock().now().to_msg()),
-            self.get_logger())
+            table.min_power, table.max_power,
+            stamp=stamp if stamp is not None else self.get_clock().now().to_msg()),
+            self.get_logger(), stop=self.worker.stop_event)
+
+    def stop_work(self) -> Optional[str]:
+        """Stop the worker at its next safe point; return where the node was."""
+        undone = self.worker.stop()
+        if undone:
+            names = [j.name for j in undone]
+            return (f'{names[0]} unfinished: its voxel map is in, the next table not '
+                    'published' + (f'; maps not learned from: {", ".join(names[1:])}'
+                                   if len(names) > 1 else ''))
+        st = self.controller.state
+        if st.grid is None:
+            return 'no voxel map received'
+        return (f'layer {st.table_layer}: its table is published, its voxel map not yet in')
+
+    def destroy_node(self) -> None:
+        """Stop the worker thread, then destroy the node."""
+        self.worker.stop()
+        super().destroy_node()
 
 
 def main(args=None) -> None:

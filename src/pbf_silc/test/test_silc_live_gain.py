@@ -3,10 +3,13 @@
 """A gain changed during a build (``ros2 param set /silc gamma``) is used and recorded.
 
 The SILC node runs in this process (no DDS: its map callback is called directly with
-synthetic maps). After the change the next update follows ``u(l+1) = u(l) + gamma e(l)`` with
-the new gain, and every ``power_<l>.npz`` records the gain that made it, which
-``summary.json`` and the report then show.
+synthetic maps, and the test waits for the update it hands to the node's worker). After the
+change the next update follows ``u(l+1) = u(l) + gamma e(l)`` with the new gain, and every
+``power_<l>.npz`` records the gain that made it, which ``summary.json`` and the report then
+show. A stop during an update leaves neither a table nor a saved state of it.
 """
+
+import threading
 
 import numpy as np
 from pbf_core import run_files
@@ -58,7 +61,8 @@ def test_a_live_gain_change_is_used_and_recorded(silc):
             assert result.successful, result.reason
         msg, y, part = layer_map(layer)
         maps[layer] = (y, part)
-        node.on_map(msg)
+        job = node.on_map(msg)
+        assert job.wait_finished(10.0) and job.state == 'done'  # the update, in the worker
     files = {layer: run_files.load_power_npz(path)
              for layer, path in run_files.list_power_npz(layers)}
     assert sorted(files) == [1, 2, 3, 4]
@@ -74,3 +78,24 @@ def test_a_live_gain_change_is_used_and_recorded(silc):
     with np.load(run_files.power_npz_path(layers, 1)) as z:
         np.savez(old, **{k: z[k] for k in z.files if k != 'gamma'})
     assert np.isnan(run_files.load_power_npz(old).gamma)
+
+
+def test_a_stop_during_an_update_leaves_no_table_and_no_state(silc, monkeypatch):
+    node, layers = silc
+    inside, release = threading.Event(), threading.Event()
+    update = node.controller.update
+
+    def slow_update(*args, **kwargs):   # a model build of a law that takes its time
+        inside.set()
+        release.wait(30.0)
+        return update(*args, **kwargs)
+
+    monkeypatch.setattr(node.controller, 'update', slow_update)
+    job = node.on_map(layer_map(0)[0])
+    assert inside.wait(10.0)
+    assert node.stop_work() == ('layer 0 unfinished: its voxel map is in, the next table not '
+                                'published')
+    release.set()
+    assert job.wait_finished(10.0) and job.state == 'done'
+    assert run_files.list_power_npz(layers) == []
+    assert not any((layers.parent / 'state').iterdir())

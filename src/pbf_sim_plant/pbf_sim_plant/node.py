@@ -10,7 +10,7 @@ reader, a power outside the laser's range, a layer already run) is logged with o
 line and skipped; the node keeps serving the next job.
 """
 
-from dataclasses import replace
+from dataclasses import dataclass, replace
 import hashlib
 from pathlib import Path
 import time
@@ -26,6 +26,7 @@ from pbf_tools import qos
 from pbf_tools.conversions import frame_msg
 from pbf_tools.noderun import run_node
 from pbf_tools.params import declare, Param
+from pbf_tools.worker import Worker
 from rclpy.node import Node
 from rclpy.time import Time
 
@@ -145,6 +146,21 @@ def plant_setup(v: Mapping[str, Any]) -> Tuple[Part, plant.PlantConfig]:
     return part, config
 
 
+@dataclass
+class LayerProgress:
+    """Where the layer in the worker is: what a stop leaves unfinished."""
+
+    layer: int
+    expected: int
+    sent: int = 0
+    phase: str = 'loading'
+
+    def unfinished(self) -> str:
+        """Return ``'layer 7 unfinished: 412 of 1255 frames sent'`` (and the phase)."""
+        text = f'layer {self.layer} unfinished: {self.sent} of {self.expected} frames sent'
+        return text if self.phase == 'publishing' else f'{text} (stopped while {self.phase})'
+
+
 class SimPlant(Node):
     """Runs job files through the simulated plant."""
 
@@ -158,6 +174,8 @@ class SimPlant(Node):
         self.run_layers = set()
         self.frame_pub = self.create_publisher(MeltPoolFrame, 'pbf/melt_pool', qos.STREAM_QOS)
         self.done_pub = self.create_publisher(LayerDone, 'pbf/layer_done', qos.LATCHED_QOS)
+        self.progress: Optional[LayerProgress] = None
+        self.worker = Worker(self, 'sim_plant_layers')
         self.create_subscription(LayerJob, 'pbf/job', self.on_job, qos.LATCHED_SUB_QOS)
         curve = v['absorptivity_curve']
         self.get_logger().info(
@@ -194,8 +212,10 @@ class SimPlant(Node):
             return None
         return job
 
-    def wait_for_subscribers(self) -> None:
+    def wait_for_subscribers(self) -> bool:
         """Wait (bounded) until the frame and LayerDone subscribers are matched.
+
+        Returns False when the node is stopping.
 
         With ``wait_for_subscribers`` > 0, each publisher waits until DDS has matched at
         least that many subscriptions and every one the ROS graph already lists (the graph
@@ -206,7 +226,7 @@ class SimPlant(Node):
         """
         need = self.values['wait_for_subscribers']
         if need <= 0:
-            return
+            return True
         deadline = time.monotonic() + self.values['wait_timeout']
         pubs = (('frame', self.frame_pub), ('LayerDone', self.done_pub))
 
@@ -223,22 +243,33 @@ class SimPlant(Node):
                 self.get_logger().warning(
                     f'only {" and ".join(missing())} subscribers matched after the wait; '
                     'running anyway')
-                return
-            time.sleep(0.01)
+                return True
+            if self.worker.wait(0.01):
+                return False
+        return True
 
     def on_job(self, msg: LayerJob) -> None:
-        """Run one layer's job and publish its frames and LayerDone."""
+        """Hand a job to the worker thread (the executor stays free for services)."""
+        self.worker.submit(f'layer {msg.layer}', self.run_job, msg)
+
+    def run_job(self, msg: LayerJob) -> None:
+        """Run one layer's job and publish its frames and LayerDone (worker thread)."""
+        layer = int(msg.layer)
+        progress = self.progress = LayerProgress(layer, int(msg.num_samples))
         job = self.load(msg)
         if job is None:
+            self.progress = None
             return
-        self.wait_for_subscribers()
-        layer = int(msg.layer)
+        progress.phase = 'waiting for subscribers'
+        if not self.wait_for_subscribers():
+            return
         config = self.config
         if abs(config.sample_rate - msg.sample_rate) > 1e-9:
             config = self.config = replace(config, sample_rate=float(msg.sample_rate))
         if self.state.layer != layer:
             self.state = replace(self.state, layer=layer, x=np.zeros_like(self.state.x))
         rng = plant.layer_rng(self.values['seed'], layer)
+        progress.phase = 'simulating'
         try:
             short, turns, shortest = plant.short_turnarounds(job)
             if short:
@@ -250,14 +281,22 @@ class SimPlant(Node):
                     'MarkDelay; docs/design-notes.md, "Scanner delays")')
             result = plant.simulate_layer(job, self.state, config, rng, self.renderer)
         except ValueError as exc:
-            self.get_logger().error(f'job for layer {layer} refused: {exc}')
+            if not self.worker.stopping:
+                self.get_logger().error(f'job for layer {layer} refused: {exc}')
+            self.progress = None
+            return
+        if self.worker.stopping:
             return
         self.run_layers.add(layer)
-        self.publish_layer(layer, result, msg.sha256, msg.sample_rate)
+        progress.expected = result.num_samples
+        if not self.publish_layer(layer, result, msg.sha256, msg.sample_rate, progress):
+            return
         self.state = plant.recoat(self.state, result, config)
+        self.progress = None
 
-    def publish_layer(self, layer: int, result, sha: str, sample_rate: float) -> None:
-        """Publish the frames of a simulated layer, then its LayerDone."""
+    def publish_layer(self, layer: int, result, sha: str, sample_rate: float,
+                      progress: LayerProgress) -> bool:
+        """Publish the frames of a simulated layer, then its LayerDone; False if stopped."""
         t_pub = time.perf_counter()
         realtime = self.values['realtime']
         period = 1.0 / sample_rate
@@ -265,24 +304,55 @@ class SimPlant(Node):
         pos = result.positions
         t0 = self.get_clock().now().nanoseconds
         period_ns = int(round(1e9 * period))
+        stop = self.worker.stop_event
+        progress.phase = 'publishing'
         for k in range(result.num_samples):
             if realtime:
                 delay = start + (k + 1) * period - time.monotonic()
-                if delay > 0:
-                    time.sleep(delay)
+                if delay > 0 and stop.wait(delay):
+                    return False
+            if stop.is_set():
+                return False
             self.frame_pub.publish(frame_msg(
                 layer, k, result.frames[k], pos[k + 1, 0], pos[k + 1, 1], result.powers[k],
                 stamp=Time(nanoseconds=t0 + (k + 1) * period_ns).to_msg()))
+            progress.sent = k + 1
         # every frame acknowledged before the layer's end, which must not be replaced unread
-        qos.publish_acked(self.frame_pub, None, self.get_logger())
+        progress.phase = 'waiting for the frames to be acknowledged'
+        qos.publish_acked(self.frame_pub, None, self.get_logger(), stop=stop)
+        if stop.is_set():
+            return False
         done = LayerDone(layer=layer, samples_sent=result.num_samples, job_sha256=sha)
         done.header.stamp = self.get_clock().now().to_msg()
-        qos.publish_acked(self.done_pub, done, self.get_logger())
+        progress.phase = 'waiting for its LayerDone to be acknowledged'
+        qos.publish_acked(self.done_pub, done, self.get_logger(), stop=stop)
+        if stop.is_set():
+            return False
         t_pub = time.perf_counter() - t_pub
         self.get_logger().info(
             f'layer {layer}: {result.num_samples} frames, scan {result.scan_time:.3f} s, '
             f'thermal {result.thermal_time:.3f} s, render {result.render_time:.3f} s, '
             f'publish {t_pub:.3f} s (real-time factor {result.realtime_factor:.2f})')
+        return True
+
+    def stop_work(self) -> Optional[str]:
+        """Stop the worker at its next safe point; return what is left unfinished."""
+        undone = self.worker.stop()
+        if not undone:
+            return None
+        progress = self.progress
+        parts = []
+        if progress is not None and undone[0].state != 'dropped':
+            parts.append(progress.unfinished())
+            undone = undone[1:]
+        if undone:
+            parts.append('jobs not started: ' + ', '.join(j.name for j in undone))
+        return '; '.join(parts) or None
+
+    def destroy_node(self) -> None:
+        """Stop the worker thread, then destroy the node."""
+        self.worker.stop()
+        super().destroy_node()
 
 
 def main(args=None) -> None:

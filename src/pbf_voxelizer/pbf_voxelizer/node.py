@@ -199,6 +199,13 @@ class Voxelizer(Node):
         else:
             self.get_logger().warning(text)
 
+    def stop_work(self) -> Optional[str]:
+        """Return the layers a stop leaves without a map (the node has no long work)."""
+        texts = [f'layer {layer} unfinished: {acc.samples_received} of {acc.num_samples} '
+                 'frames received, no voxel map published'
+                 for layer, acc in sorted(self.layers.items())]
+        return '; '.join(texts) or None
+
 
 def main(args=None) -> None:
     """Run the voxelizer node (events executor: a fraction of the CPU at 2 kHz)."""
