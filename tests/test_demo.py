@@ -111,6 +111,9 @@ def test_bag_holds_every_topic_and_frame(prism_run):
     dones = [bag.deserialize(m) for m in bag.read_messages(str(run_dir / 'bag'),
                                                            ['/pbf/layer_done'])]
     assert counts['/pbf/melt_pool'] == sum(d.samples_sent for d in dones)
+    import yaml
+    meta = yaml.safe_load((run_dir / 'bag' / 'metadata.yaml').read_text())
+    assert meta['rosbag2_bagfile_information']['ros_distro'] == 'jazzy'
 
 
 def test_summary_agrees_with_maps_in_bag(prism_run):

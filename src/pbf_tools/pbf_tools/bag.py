@@ -8,7 +8,8 @@ The engine behind ``ros2 bag record|play|info`` and the ``pbf`` tools that reuse
   ``/pbf/melt_pool``, TRANSIENT_LOCAL where every publisher latches), on an
   single-threaded executor; a writer thread appends to the bag. Message definitions (custom
   ``pbf_interfaces`` types included, read from their .msg files) are stored as MCAP
-  schemas in ``ros2msg`` encoding and the offered QoS profiles in the metadata.
+  schemas in ``ros2msg`` encoding and the offered QoS profiles in the metadata, which
+  names the distro the definitions are from (:data:`ROS_DISTRO`).
 - :func:`play` republishes the serialized messages in recorded order at recorded timing
   scaled by ``rate`` with the recorded QoS, waiting (bounded) for subscribers first and
   for reliable acknowledgements at the end.
@@ -29,6 +30,12 @@ from pbf_tools import qos as pbf_qos
 
 #: Compression choices of :func:`record` (``zstd``: MCAP chunk compression).
 COMPRESSION_CHOICES = ('zstd', 'none')
+
+#: The ``ros_distro`` of the bags written here: the distro of the type store
+#: (:func:`make_typestore`) whose definitions and type hashes they hold.
+ROS_DISTRO = 'jazzy'
+
+_DISTRO_RE = re.compile(r'^(\s*ros_distro: )rosbags$', re.MULTILINE)
 
 _BUILTIN_TYPES = {
     'bool', 'byte', 'char', 'float32', 'float64', 'int8', 'uint8', 'int16', 'uint16',
@@ -197,8 +204,33 @@ def default_bag_name() -> str:
     return datetime.datetime.now().strftime('rosbag2_%Y_%m_%d-%H_%M_%S')
 
 
+def _name_distro(metadata: str) -> str:
+    """Return bag metadata (YAML text written by rosbags) naming :data:`ROS_DISTRO`."""
+    return _DISTRO_RE.sub(rf'\g<1>{ROS_DISTRO}', metadata, count=1)
+
+
+def _writer_class() -> Any:
+    """Return rosbags' Writer with the metadata naming :data:`ROS_DISTRO`, not ``rosbags``.
+
+    rosbags writes ``ros_distro: rosbags`` into both ``metadata.yaml`` and the copy of the
+    metadata stored in the MCAP file; ``ros2 bag info`` shows it as the bag's distro.
+    """
+    from rosbags.rosbag2 import Writer
+
+    class JazzyWriter(Writer):
+        def close(self) -> None:
+            storage = self.storage
+            close_storage = storage.close
+            storage.close = lambda version, metadata: close_storage(version,
+                                                                    _name_distro(metadata))
+            super().close()
+            self.metapath.write_text(_name_distro(self.metapath.read_text('utf8')), 'utf8')
+
+    return JazzyWriter
+
+
 def _open_writer(out_dir: str, compression: str) -> Any:
-    from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
+    from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin
     if compression not in COMPRESSION_CHOICES:
         raise ValueError(
             f'unknown compression {compression!r}; valid: {", ".join(COMPRESSION_CHOICES)}')
@@ -207,7 +239,7 @@ def _open_writer(out_dir: str, compression: str) -> Any:
     parent = os.path.dirname(os.path.abspath(out_dir))
     if not os.path.isdir(parent):
         raise BagError(f"parent folder '{parent}' does not exist")
-    writer = Writer(out_dir, version=9, storage_plugin=StoragePlugin.MCAP)
+    writer = _writer_class()(out_dir, version=9, storage_plugin=StoragePlugin.MCAP)
     if compression == 'zstd':
         writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
     writer.open()

@@ -132,6 +132,11 @@ def test_record_play_roundtrip(ros, tmp_path):
     assert info.size < raw_size / 3, 'zstd chunk compression expected'
     proc = run_ros2('bag', 'info', bag_dir, domain_id=domain)
     assert proc.returncode == 0 and f'Count: {N_FRAMES}' in proc.stdout
+    # the distro of the definitions, in metadata.yaml and in the MCAP file's copy of it
+    assert info.ros_distro == 'jazzy' and 'ROS Distro:        jazzy\n' in proc.stdout
+    import yaml
+    meta = yaml.safe_load((tmp_path / 'run_bag' / 'metadata.yaml').read_text())
+    assert meta['rosbag2_bagfile_information']['ros_distro'] == 'jazzy'
 
     # --- an independent reader: mcap + mcap-ros2-support decode from the stored schemas
     mcap_files = [f for f in os.listdir(bag_dir) if f.endswith('.mcap')]
@@ -142,6 +147,10 @@ def test_record_play_roundtrip(ros, tmp_path):
         for schema, channel, message, ros_msg in reader.iter_decoded_messages():
             assert schema.encoding == 'ros2msg'
             decoded.setdefault(channel.topic, []).append((schema.name, message, ros_msg))
+        stored_meta = [m for m in reader.iter_metadata() if m.name == 'rosbag2']
+    assert len(stored_meta) == 1
+    assert yaml.safe_load(stored_meta[0].metadata['serialized_metadata'])['ros_distro'] == \
+        'jazzy'
     assert len(decoded[FRAME_TOPIC]) == N_FRAMES
     name, message, frame = decoded[FRAME_TOPIC][7]
     assert name == 'pbf_interfaces/msg/MeltPoolFrame'
