@@ -52,6 +52,7 @@ node's default. Why these choices, and the figures behind them: ``docs/design-no
 Units: mm, s, W, K (rise over ambient).
 """
 
+from collections import OrderedDict
 from dataclasses import dataclass, field, replace
 import math
 import time
@@ -71,7 +72,7 @@ __all__ = [
     'PlantConfig', 'PlantState', 'LayerResult', 'LayerInputs', 'new_build', 'layer_inputs',
     'layer_rng', 'simulate_layer', 'recoat', 'run_layers', 'window_mask', 'graded_cells',
     'laser_off_gaps', 'short_turnarounds', 'MIN_TURNAROUND_OFF_TIME', 'NEIGHBOUR_DISTANCE',
-    'Z_CELLS',
+    'Z_CELLS', 'ENGINES', 'TRACK_BOX', 'TRACK_BOX_RECENTRE',
     'check_absorptivity_curve', 'parse_absorptivity_curve', 'format_absorptivity_curve',
     'PAPER_MACHINE_CURVE',
 ]
@@ -79,6 +80,11 @@ __all__ = [
 MASK_KINDS = ('point', 'distributed', 'gaussian')
 Z_CELLS = ('graded', 'uniform')
 DTYPES = ('float32', 'float64')
+ENGINES = ('fast', 'reference')
+TRACK_BOX = 8
+"""Half-width [elements] of the box on which the fast engine carries the current track's heat."""
+TRACK_BOX_RECENTRE = 3
+"""The box moves when the spot is more than ``TRACK_BOX - TRACK_BOX_RECENTRE`` from its centre."""
 GRADING_RATIO = 1.6
 
 #: The absorptivity curve of the simulated plant's calibration to the paper's machine, the
@@ -278,10 +284,13 @@ class PlantConfig:
     render: RenderConfig = field(default_factory=RenderConfig)
     z_cells: Union[str, Tuple[int, ...]] = 'graded'
     dtype: str = 'float32'
+    engine: str = 'fast'
 
     def __post_init__(self) -> None:
         if self.dtype not in DTYPES:
             raise ValueError(f'dtype must be one of {DTYPES}, got {self.dtype!r}')
+        if self.engine not in ENGINES:
+            raise ValueError(f'engine must be one of {ENGINES}, got {self.engine!r}')
         if not self.mesh_size > 0:
             raise ValueError(f'mesh_size must be > 0 mm, got {self.mesh_size!r}')
         if int(self.window_layers) != self.window_layers or self.window_layers < 1:
@@ -521,15 +530,32 @@ def _thickness(part: Part, config: PlantConfig) -> Optional[np.ndarray]:
     return np.asarray(cells[::-1], dtype=float) * part.layer_thickness
 
 
+_MODELS: 'OrderedDict[tuple, ThermalModel]' = OrderedDict()
+_MODEL_CACHE_SIZE = 8
+
+
 def _model(part: Part, layer: int, origin, shape, config: PlantConfig,
            dt: Optional[float] = None, scheme: str = 'explicit',
            substeps: Optional[int] = None) -> ThermalModel:
+    """Return the window's model while ``layer`` is scanned (shared by equal masks)."""
     mask = window_mask(part, layer, origin, shape, config.mesh_size, config.cells)
-    return ThermalModel(shape, (config.mesh_size, config.mesh_size, part.layer_thickness),
-                        1.0 / config.sample_rate if dt is None else dt,
-                        material=config.material, mask=mask, powder_mode='excluded',
-                        scheme=scheme, substeps=substeps, absorptivity=config.absorptivity,
-                        origin=origin, thickness=_thickness(part, config))
+    thickness = _thickness(part, config)
+    dt = 1.0 / config.sample_rate if dt is None else dt
+    key = (mask.tobytes(), tuple(shape), tuple(origin), config.mesh_size, part.layer_thickness,
+           dt, config.material, config.absorptivity, scheme, substeps,
+           None if thickness is None else thickness.tobytes())
+    model = _MODELS.get(key)
+    if model is None:
+        model = ThermalModel(shape, (config.mesh_size, config.mesh_size, part.layer_thickness),
+                             dt, material=config.material, mask=mask, powder_mode='excluded',
+                             scheme=scheme, substeps=substeps, absorptivity=config.absorptivity,
+                             origin=origin, thickness=thickness)
+        _MODELS[key] = model
+        while len(_MODELS) > _MODEL_CACHE_SIZE:
+            _MODELS.popitem(last=False)
+    else:
+        _MODELS.move_to_end(key)
+    return model
 
 
 def new_build(part: Part, config: Optional[PlantConfig] = None) -> PlantState:
@@ -822,6 +848,8 @@ def simulate_layer(job: jobfile.ScanJob, state: PlantState,
     part = state.part
     inp = layer_inputs(job, config)
     model = _model(part, state.layer, state.origin, state.shape, config)
+    if config.engine == 'fast' and config.dtype == 'float32' and model.scheme == 'explicit':
+        return _simulate_fast(inp, model, state, config, rng, ren, t_wall)
     cooling = config.jump_cooling and np.any(inp.idle > 0)
     n_t = inp.num_samples
     ny, nx = config.render.camera.shape
@@ -883,6 +911,190 @@ def simulate_layer(job: jobfile.ScanJob, state: PlantState,
     x = x_bg.astype(float) + x_trk
     return LayerResult(state.layer, frames, inp.positions, inp.power, bg, grad, spot, x,
                        inp.scan_time, t_th, t_rd, time.perf_counter() - t_wall)
+
+
+def _padded_index(model: ThermalModel, phi_index: np.ndarray) -> np.ndarray:
+    """Index in the fast engine's padded ``(L + 2, N2 + 2, N1 + 2)`` grid of phi indices."""
+    n1, n2, _ = model.shape
+    i = phi_index % n1
+    j = (phi_index // n1) % n2
+    k = phi_index // (n1 * n2)
+    return (k + 1) * (n1 + 2) * (n2 + 2) + (j + 1) * (n1 + 2) + (i + 1)
+
+
+def _engine_rates(model: ThermalModel):
+    """Rates [1/s] of the explicit sub-step on the padded grid, and the two time steps.
+
+    Returns ``(rates, kf, limits)``: the seven float32 arrays (centre, -x, +x, -y, +y, -z,
+    +z) of ``C^-1 G``, the first fast plane (padded index) and the positivity limits [s] of
+    the fast and the medium planes (cached on the model).
+    """
+    cached = model.__dict__.get('_engine_rates')
+    if cached is not None:
+        return cached
+    n1, n2, n_l = model.shape
+    inv_c = model.inv_capacity.reshape((n1, n2, n_l), order='F')
+    shape = (n_l + 2, n2 + 2, n1 + 2)
+
+    def pad(field):
+        out = np.zeros(shape, np.float32)
+        out[1:-1, 1:-1, 1:-1] = np.transpose(field, (2, 1, 0))
+        return out.ravel()
+
+    zero = np.zeros((n1, n2, n_l))
+    rw, re_, rs, rn, rd, ru = (zero.copy() for _ in range(6))
+    rw[1:] = model.gx * inv_c[1:]
+    re_[:-1] = model.gx * inv_c[:-1]
+    rs[:, 1:] = model.gy * inv_c[:, 1:]
+    rn[:, :-1] = model.gy * inv_c[:, :-1]
+    rd[:, :, 1:] = model.gz * inv_c[:, :, 1:]
+    ru[:, :, :-1] = model.gz * inv_c[:, :, :-1]
+    r0 = (-model.inv_capacity * model.outflow).reshape((n1, n2, n_l), order='F')
+    rates = tuple(pad(f) for f in (r0, rw, re_, rs, rn, rd, ru))
+    with np.errstate(divide='ignore'):
+        lim = np.where(r0 < 0, -1.0 / np.where(r0 < 0, r0, -1.0), np.inf)
+    plane_lim = lim.min(axis=(0, 1))                       # bottom plane first
+    # fast: the planes whose limit is below the period (they take the reference's
+    # sub-steps) and the plane under them; medium: the planes below, one step a period
+    # (each within its limit). The buffer plane keeps the coarser step away from the heated
+    # planes: background errors of ~1 K at the hottest spots against ~6 K without it.
+    dt = model.dt * (1 - 1e-9)
+    need = np.flatnonzero(plane_lim < dt)
+    kf = max(0, int(need.min()) - 1) if need.size else n_l
+    limits = np.array([plane_lim[kf:].min() if kf < n_l else np.inf,
+                       plane_lim[:kf].min() if kf > 0 else np.inf])
+    out = (rates, kf + 1, limits)
+    model._engine_rates = out
+    return out
+
+
+def _deposits(model: ThermalModel, inp: LayerInputs, config: PlantConfig):
+    """Per-frame deposits: CSR pointers, padded top indices, K/s per W, own-track flags.
+
+    Frame ``k`` deposits its power over the ``m`` sub-positions of its interval (weight
+    ``1 / m`` each, on the model's masks there), flagged when the sub-position is on the
+    frame's own track.
+    """
+    n_t = inp.num_samples
+    m_sub = inp.sub_positions.shape[1]
+    own = (inp.sub_track == inp.track[1:, None]).ravel()
+    pts = inp.sub_positions.reshape(-1, 2)
+    if config.mask_kind == 'point':
+        cols = _laser_masks(model, pts, 'point', {}).indices
+        vals = np.full(cols.size, 1.0 / m_sub)
+        ptr = np.arange(0, n_t * m_sub + 1, m_sub, dtype=np.int64)
+        flags = own
+    else:
+        kwargs = {'sigma': config.mask_sigma} if config.mask_kind == 'gaussian' else {}
+        sub = sp.csr_matrix(_laser_masks(model, pts, config.mask_kind, kwargs))
+        counts = np.diff(sub.indptr)
+        cols = sub.indices
+        vals = sub.data / m_sub
+        flags = np.repeat(own, counts)
+        ptr = np.concatenate([[0], np.cumsum(counts.reshape(n_t, m_sub).sum(axis=1))])
+    top = model.top_indices[cols]
+    scale = model.absorptivity * model.inv_capacity[top]
+    return (ptr.astype(np.int64), _padded_index(model, top).astype(np.int64),
+            (scale * vals).astype(np.float32), np.asarray(flags, dtype=bool))
+
+
+def _simulate_fast(inp: LayerInputs, model: ThermalModel, state: PlantState,
+                   config: PlantConfig, rng: Optional[np.random.Generator],
+                   ren: FrameRenderer, t_wall: float) -> LayerResult:
+    """:func:`simulate_layer` by the compiled engine (:mod:`pbf_core.plant_engine`)."""
+    from . import plant_engine
+    n_t = inp.num_samples
+    ny, nx = config.render.camera.shape
+    n1, n2, n_l = model.shape
+    frames = np.empty((n_t, ny, nx), dtype=np.uint8)
+    bg = np.zeros(n_t)
+    grad = np.zeros((n_t, 2))
+    spot = np.zeros(n_t)
+    x = np.zeros((n_l + 2, n2 + 2, n1 + 2), np.float32)
+    x[1:-1, 1:-1, 1:-1] = np.asarray(state.x, dtype=np.float32).reshape((n_l, n2, n1))
+    x = x.ravel()
+    nz = config.render.noise
+    if nz.enabled and rng is None:
+        raise ValueError('rng (numpy.random.Generator) is required when noise is enabled')
+    t_th = 0.0
+    if n_t:
+        t0 = time.perf_counter()
+        rates, kf, limits = _engine_rates(model)
+        ptr, dep_at, dep_val, dep_own = _deposits(model, inp, config)
+        idx, w, gxw, gyw = _surface_stencil(model, inp.positions[1:])
+        pos = inp.positions[1:]
+        for p in (pos[np.argmin(pos[:, 0])], pos[np.argmax(pos[:, 0])],
+                  pos[np.argmin(pos[:, 1])], pos[np.argmax(pos[:, 1])]):
+            model.element_of(p)                   # the model's range check
+        d1 = np.floor((pos[:, 0] - model.origin[0]) / model.spacing[0]).astype(np.int64)
+        d2 = np.floor((pos[:, 1] - model.origin[1]) / model.spacing[1]).astype(np.int64)
+        spot_at = _padded_index(model, model.top_indices[d1 + d2 * n1]).astype(np.int64)
+        if nz.enabled:
+            draws, blobs = plant_engine.draw_noise(
+                rng, n_t, nz.subpixel, nz.bank_size, nz.spatter_rate,
+                np.asarray(nz.spatter_radius, float), np.asarray(nz.spatter_peak, float),
+                (ny, nx))
+            cells = draws[:, 3].astype(np.int64)
+        else:
+            draws, blobs = np.zeros((n_t, plant_engine.NOISE_FIELDS)), np.zeros((0, 4))
+            cells = np.zeros(n_t, np.int64)
+        directions = inp.direction[1:]
+        # one kernel per (direction, sub-pixel cell), as the renderer keys its cache
+        keys = np.stack([np.round(directions % (2 * math.pi), 4), cells], axis=1)
+        uniq, first, kern_of = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+        stack = []
+        for q in first:
+            off = ren.cell_offset(int(cells[q])) if nz.enabled else (0.0, 0.0)
+            stack.append((ren.kernel(inp.velocity, float(directions[q]), off),)
+                         + ren.lit_boxes(inp.velocity, float(directions[q]), off))
+        kern_of = np.asarray(kern_of, dtype=np.int64).ravel()
+        tab = ren.tables()
+        kernels = np.stack([q[0] for q in stack])
+        levels = np.stack([q[1] for q in stack])
+        boxes = np.stack([q[2] for q in stack])
+        cam = config.render.camera
+        eff = np.atleast_1d(config.effective_power(inp.power)).astype(float)
+        t_th = time.perf_counter() - t0
+        plant_engine.run_frames(
+            x, rates, (n_l, n2, n1), kf, limits, model.dt, TRACK_BOX, TRACK_BOX_RECENTRE,
+            inp.track[1:].astype(np.int64), d2 + 1, np.asarray(inp.idle, float), ptr, dep_at,
+            dep_val, dep_own, _padded_index(model, idx).astype(np.int64), w, gxw, gyw,
+            spot_at, eff,
+            nz.enabled, draws, blobs, nz.power_jitter, nz.position_jitter, nz.shot_noise,
+            float((cam.dn_per_electron * nz.read_noise) ** 2), cam.black_level,
+            cam.dn_per_electron, tab['bank'], kernels, kern_of, levels, boxes, tab['margin'],
+            np.cos(directions), np.sin(directions), config.render.orientation == 'scan',
+            tab['fx'], tab['fy'], float(config.render.gradient_radius), tab['t_lo'],
+            tab['inv_step'], tab['lut_dn'],
+            tab['lut_slope'], ren.dark_values(), frames, bg, grad, spot)
+    x = x.reshape((n_l + 2, n2 + 2, n1 + 2))[1:-1, 1:-1, 1:-1].astype(float).ravel()
+    wall = time.perf_counter() - t_wall
+    return LayerResult(state.layer, frames, inp.positions, inp.power, bg, grad, spot, x,
+                       inp.scan_time, t_th, wall - t_th, wall)
+
+
+def compile_engine() -> float:
+    """Compile the fast engine (numba, cached on disk) by running a small layer; seconds.
+
+    ``make setup`` runs it once after the build, so that no node or test pays the compile
+    time (~10-20 s on first use) and concurrent processes find the cache.
+    """
+    from shapely.geometry import box
+    t0 = time.perf_counter()
+    sec = box(0.0, 0.0, 1.0, 1.0)
+    part = Part(name='compile', num_layers=1, layer_thickness=0.04, hatch_angle=0.0,
+                layer_rotation=0.0, footprint=(0.0, 0.0, 1.0, 1.0), section_at=lambda z: sec)
+    from .scanpath import plan_layer
+    plan = plan_layer(part, 0)
+    job = jobfile.build_job(plan, np.full(plan.num_voxels, np.nan), nominal_power=250.0)
+    for noise in (True, False):
+        config = PlantConfig()
+        if not noise:
+            config = replace(config, render=replace(config.render,
+                                                    noise=replace(config.render.noise,
+                                                                  enabled=False)))
+        simulate_layer(job, new_build(part, config), config, layer_rng(0, 0))
+    return time.perf_counter() - t0
 
 
 def recoat(state: PlantState, result: LayerResult,

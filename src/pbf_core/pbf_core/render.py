@@ -362,7 +362,11 @@ def _source_kernel(pool: MeltPoolSource, velocity: float, u: np.ndarray,
     return out
 
 
+LIT_LEVELS = 40
+"""Levels of :meth:`FrameRenderer.lit_boxes`: ``max * 10 ** (-j / 4)``, ``j = 0 .. 39``."""
+
 _SHARED_LUTS: Dict[CameraModel, tuple] = {}
+_SHARED_BOXES: Dict[int, Tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 _SHARED_BANKS: Dict[tuple, np.ndarray] = {}
 _SHARED_KERNELS: Dict[tuple, Dict[tuple, np.ndarray]] = {}
 
@@ -687,6 +691,70 @@ class FrameRenderer:
         np.clip(sig, 0.0, 255.0, out=sig)
         sig += np.float32(0.5)
         return sig.astype(np.uint8)
+
+    def lit_boxes(self, velocity: float, direction: float,
+                  offset: Tuple[float, float] = (0.0, 0.0)) -> Tuple[np.ndarray, np.ndarray]:
+        """Bounding boxes of the kernel's values above each of :data:`LIT_LEVELS` levels.
+
+        Returns ``(levels, boxes)``: ``levels[j]`` [K/W] and ``boxes[j] = (r0, r1, c0, c1)``,
+        the half-open rows and columns of :meth:`kernel` (margin included) outside which
+        every value is below ``levels[j]``. Cached with the kernel.
+        """
+        ker = self.kernel(velocity, direction, offset)
+        got = _SHARED_BOXES.get(id(ker))
+        if got is not None and got[0] is ker:
+            return got[1], got[2]
+        levels = float(ker.max()) * 10.0 ** (-np.arange(LIT_LEVELS) / 4.0)
+        boxes = np.zeros((LIT_LEVELS, 4), np.int64)
+        for axis, col in ((1, 0), (0, 2)):
+            peak = ker.max(axis=axis)
+            hit = peak[None, :] >= levels[:, None]
+            boxes[:, col] = np.argmax(hit, axis=1)
+            boxes[:, col + 1] = hit.shape[1] - np.argmax(hit[:, ::-1], axis=1)
+        if len(_SHARED_BOXES) > 4096:
+            _SHARED_BOXES.clear()
+        _SHARED_BOXES[id(ker)] = (ker, levels, boxes)
+        return levels, boxes
+
+    def cell_offset(self, cell: int) -> Tuple[float, float]:
+        """Sub-pixel offset (rows, columns) [px] of the noise model's cell ``cell``."""
+        ns = self.config.noise.subpixel
+        if ns <= 1:
+            return (0.0, 0.0)
+        return ((cell // ns + 0.5) / ns - 0.5, (cell % ns + 0.5) / ns - 0.5)
+
+    def tables(self) -> Dict[str, object]:
+        """Return the read-only tables of the chain, for a compiled renderer of the same frames.
+
+        Keys: ``t_lo``, ``inv_step`` (band-signal table origin [K] and 1 / step [1/K]),
+        ``lut_dn``, ``lut_slope`` (float32), ``fx``, ``fy`` (float32 pixel offsets [mm],
+        clipped to ``gradient_radius``), ``margin`` (jitter margin [px]), ``bank`` (float32
+        standard normals, empty without noise).
+        """
+        return {'t_lo': float(self._t_lo), 'inv_step': float(np.float32(1.0 / self._LUT_STEP)),
+                'lut_dn': self._lut_dn, 'lut_slope': self._lut_slope, 'fx': self._fx,
+                'fy': self._fy, 'margin': int(self._margin),
+                'bank': self._bank if self._bank is not None else np.zeros(1, np.float32)}
+
+    def dark_values(self) -> np.ndarray:
+        """uint8 value of a pixel below the band-signal table at each noise-bank offset.
+
+        Such a pixel holds the table's first value; with noise its frame value depends only
+        on the bank entry it takes (:mod:`pbf_core.plant_engine` copies these instead of
+        computing the dark part of a frame). Without noise one value. Cached.
+        """
+        got = self.__dict__.get('_dark')
+        if got is None:
+            from .plant_engine import dark_bank
+            cam = self.config.camera
+            nz = self.config.noise
+            bank = self._bank if self._bank is not None else np.zeros(1, np.float32)
+            got = dark_bank(self._lut_dn[0], bank, nz.enabled, nz.shot_noise,
+                            float((cam.dn_per_electron * nz.read_noise) ** 2),
+                            cam.black_level, cam.dn_per_electron)
+            got.flags.writeable = False
+            self._dark = got
+        return got
 
     def _add_spatter(self, sig: np.ndarray, rng: np.random.Generator) -> None:
         nz = self.config.noise

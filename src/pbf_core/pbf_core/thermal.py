@@ -52,6 +52,7 @@ state it runs on the sub-step matrix stored by diagonals. Accuracy and speed fig
 from __future__ import annotations
 
 from dataclasses import dataclass
+import functools
 import math
 from typing import Optional, Sequence, Tuple, Union
 
@@ -422,16 +423,24 @@ class ThermalModel:
             self.sink_field = np.zeros(self.shape)
             if self.bottom == 'substrate':
                 self.sink_field[:, :, 0] = kf[:, :, 0] * (dx * dy / (0.5 * (tz[0] + dz)))
-        self.G = assemble_conductance(self.gx, self.gy, self.gz, self.sink_field)
         cap = self.cap_field.ravel(order='F')
         self.capacity = cap
         act = self.active.ravel(order='F')
         self._act = act
         self.inv_capacity = np.divide(1.0, cap, out=np.zeros_like(cap), where=act)
-        outflow = -self.G.diagonal()
+        outflow = self.sink_field.copy()
+        for g, axis in ((self.gx, 0), (self.gy, 1), (self.gz, 2)):
+            lo = [slice(None)] * 3
+            hi = [slice(None)] * 3
+            lo[axis] = slice(None, -1)
+            hi[axis] = slice(1, None)
+            outflow[tuple(lo)] += g
+            outflow[tuple(hi)] += g
+        self.outflow = outflow.ravel(order='F')
+        """Conductance of each element to its neighbours and the substrate [W/K] (``-diag G``)."""
         with np.errstate(divide='ignore'):
-            lim = np.where(act & (outflow > 0), cap / np.where(outflow > 0, outflow, 1.0),
-                           np.inf)
+            lim = np.where(act & (self.outflow > 0),
+                           cap / np.where(self.outflow > 0, self.outflow, 1.0), np.inf)
         self.max_substep = float(lim.min())
         self.min_substeps = max(1, int(math.ceil(self.dt / self.max_substep * (1 - 1e-12))))
         n = self.num_states
@@ -442,31 +451,45 @@ class ThermalModel:
             if m < self.min_substeps:
                 raise ValueError(f'substeps must be >= {self.min_substeps} for the explicit '
                                  f'scheme at this mesh and dt (stability/positivity), got {m}')
-            self.substeps = m
-            self.substep = self.dt / m
-            s = sp.diags(act.astype(float)) + sp.diags(self.substep * self.inv_capacity) @ self.G
-            self._S = sp.csr_matrix(s)
-            self._S.eliminate_zeros()
-            self._lu = None
         else:
             m = 1 if self._substeps_arg is None else self._substeps_arg
-            self.substeps = m
-            self.substep = self.dt / m
-            mat = sp.diags(cap) - self.substep * self.G
-            mat = sp.csr_matrix(mat)
-            inactive = np.flatnonzero(~act)
-            if inactive.size:
-                keep = sp.diags(act.astype(float))
-                mat = keep @ mat @ keep + sp.diags((~act).astype(float))
-            self._M = sp.csc_matrix(mat)
-            self._lu = spla.splu(self._M)
-            self._S = None
+        self.substeps = m
+        self.substep = self.dt / m
         # absorbed power [W] per top element -> source in K/s
         self._src_scale = self.absorptivity * self.inv_capacity[top]
         self.A = spla.LinearOperator((n, n), matvec=self.apply_A, matmat=self.apply_A,
                                      dtype=float)
         self.B = spla.LinearOperator((n, n1 * n2), matvec=self.apply_B, matmat=self.apply_B,
                                      dtype=float)
+
+    # ------------------------------------------------------------------ matrices (lazy)
+    @functools.cached_property
+    def G(self) -> sp.csr_matrix:
+        """Conductance matrix [W/K] (:func:`assemble_conductance`), assembled on first use."""
+        return assemble_conductance(self.gx, self.gy, self.gz, self.sink_field)
+
+    @functools.cached_property
+    def _S(self) -> Optional[sp.csr_matrix]:
+        """Explicit sub-step matrix ``diag(active) + h C^-1 G`` (None for the implicit scheme)."""
+        if self.scheme != 'explicit':
+            return None
+        s = sp.diags(self._act.astype(float)) + sp.diags(self.substep * self.inv_capacity) @ self.G
+        s = sp.csr_matrix(s)
+        s.eliminate_zeros()
+        return s
+
+    @functools.cached_property
+    def _lu(self):
+        """LU factors of the implicit scheme's matrix (None for the explicit scheme)."""
+        if self.scheme == 'explicit':
+            return None
+        mat = sp.csr_matrix(sp.diags(self.capacity) - self.substep * self.G)
+        act = self._act
+        if np.any(~act):
+            keep = sp.diags(act.astype(float))
+            mat = keep @ mat @ keep + sp.diags((~act).astype(float))
+        self._M = sp.csc_matrix(mat)
+        return spla.splu(self._M)
 
     # ------------------------------------------------------------------ sizes
     @property

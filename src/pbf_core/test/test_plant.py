@@ -286,12 +286,12 @@ def test_invalid_config():
 
 
 def test_float32_state_is_the_float64_one():
-    # the default single-precision loop against the exact (float64) arithmetic
+    # the reference loop in single precision against its exact (float64) arithmetic
     part = _block()
     job = _job(TWO_TRACKS)
     runs = []
     for dtype in ('float32', 'float64'):
-        cfg = replace(QUIET, dtype=dtype)
+        cfg = replace(QUIET, dtype=dtype, engine='reference')
         runs.append(plant.simulate_layer(job, plant.new_build(part, cfg), cfg))
     scale = np.abs(runs[1].state).max()
     assert runs[0].state.dtype == np.float64

@@ -86,6 +86,9 @@ PARAMS = (
           10.0, read_only=True),
     Param('mask_kind', _DEFAULT.mask_kind, 'laser mask of the thermal model',
           choices=plant.MASK_KINDS, read_only=True),
+    Param('engine', _DEFAULT.engine, 'how the plant computes a layer: fast (the compiled '
+          'layer loop, ~10x the machine) or reference (the step-by-step loop it is checked '
+          'against)', choices=plant.ENGINES, read_only=True),
     Param('recoat_time', 0.0, 'cooling time between layers [s]; 0 = ambient at every new '
           'layer (Assumption 2)', 0.0, 3600.0, read_only=True),
     Param('exposure_scale', 1.0, 'camera exposure (or aperture area) relative to the '
@@ -138,7 +141,7 @@ def plant_setup(v: Mapping[str, Any]) -> Tuple[Part, plant.PlantConfig]:
         margin=v['margin'], material=MATERIALS[v['material']],
         absorptivity=v['absorptivity'],
         absorptivity_curve=plant.parse_absorptivity_curve(v['absorptivity_curve']),
-        mask_kind=v['mask_kind'],
+        mask_kind=v['mask_kind'], engine=v['engine'],
         recoat_time=v['recoat_time'] or None,
         render=replace(base.render, noise=_noise(v['noise_level']),
                        camera=replace(base.render.camera, exposure=base.render.camera.exposure
