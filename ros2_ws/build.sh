@@ -11,7 +11,9 @@ colcon --log-base "$ws/log" build --base-paths "$ws/../src" --build-base "$ws/bu
 # The plant's compiled engine (numba): compiled once here into its on-disk cache, so that
 # no node or test pays the compile time and concurrent processes share the cache.
 echo "build: compiling the simulated plant's engine (numba, cached)"
+set +u
 # shellcheck disable=SC1091
 source "$ws/env.sh"
+set -u
 python -c 'from pbf_core.plant import compile_engine; print(f"build: {compile_engine():.1f} s")'
 touch "$ws/install/.pbf_stamp"
