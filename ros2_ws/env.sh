@@ -22,6 +22,9 @@ if [ ! -f "$_pbf_ros_setup" ]; then
   esac
 fi
 export RMW_IMPLEMENTATION=${RMW_IMPLEMENTATION:-rmw_fastrtps_cpp}
+# One BLAS thread: on this 2-core machine, with the nodes sharing it, OpenBLAS's threads
+# made a 320 x 320 Cholesky take 0.4 s instead of 1 ms (docs/design-notes.md).
+export OPENBLAS_NUM_THREADS=${OPENBLAS_NUM_THREADS:-1}
 if [ "${1:-}" != "--no-workspace" ]; then
   if [ -f "$_pbf_ws/install/local_setup.bash" ] && [ -n "${BASH_VERSION:-}" ]; then
     # shellcheck disable=SC1091

@@ -37,6 +37,7 @@ from .geometry import Part
 from .grid import VoxelGrid
 from .render import FrameRenderer
 from .scanpath import plan_layer, ScanParams
+from .control_model import ModelConfig, PlannedModels
 from .silc import PowerTable, safe_table, SilcConfig, SilcController
 from .voxelize import job_accumulator, LayerResult, save_layer_npz
 
@@ -75,6 +76,8 @@ class LoopSetup:
         The plant's noise seed.
     first_layer, end_layer : int
         Layers ``first_layer .. end_layer - 1`` are run.
+    model : pbf_core.control_model.ModelConfig, optional
+        The control model's physics, for the model-based law (``silc.law == 'model'``).
     """
 
     part: Part
@@ -90,6 +93,7 @@ class LoopSetup:
     seed: int = 0
     first_layer: int = 0
     end_layer: int = 1
+    model: Optional[ModelConfig] = None
 
     def __post_init__(self) -> None:
         if not 0 <= self.first_layer < self.end_layer <= self.part.num_layers:
@@ -184,6 +188,10 @@ def run_loop(setup: LoopSetup, out_dir: Optional[Union[str, Path]] = None,
     if state.layer != setup.first_layer:
         state = replace(state, layer=setup.first_layer, x=np.zeros_like(state.x))
     controller = SilcController(setup.silc)
+    models = None
+    if setup.silc.law == 'model':
+        models = PlannedModels(setup.part, setup.scan, setup.grid, setup.job_options,
+                               setup.model)
     opts: Dict[str, object] = dict(setup.job_options)
     nominal = float(opts.get('nominal_power', 250.0))
     last_good = np.full(setup.grid.num_voxels, nominal)
@@ -207,7 +215,7 @@ def run_loop(setup: LoopSetup, out_dir: Optional[Union[str, Path]] = None,
         if layers_dir is not None:
             save_layer_npz(result, layers_dir)
         values = result.y_s.astype(np.float32).astype(np.float64)
-        update = controller.update(layer, values, setup.grid, result.counts > 0)
+        update = controller.update(layer, values, setup.grid, result.counts > 0, models)
         table = update.table if update.accepted else None
         used = last_good.copy()
         if table is not None:

@@ -74,7 +74,7 @@ __all__ = [
     'laser_off_gaps', 'short_turnarounds', 'MIN_TURNAROUND_OFF_TIME', 'NEIGHBOUR_DISTANCE',
     'Z_CELLS', 'ENGINES', 'TRACK_BOX', 'TRACK_BOX_RECENTRE',
     'check_absorptivity_curve', 'parse_absorptivity_curve', 'format_absorptivity_curve',
-    'PAPER_MACHINE_CURVE',
+    'PAPER_MACHINE_CURVE', 'CarriedHeat', 'carried_heat', 'compile_engine',
 ]
 
 MASK_KINDS = ('point', 'distributed', 'gaussian')
@@ -998,6 +998,34 @@ def _deposits(model: ThermalModel, inp: LayerInputs, config: PlantConfig):
             (scale * vals).astype(np.float32), np.asarray(flags, dtype=bool))
 
 
+def _padded_state(model: ThermalModel, x: np.ndarray) -> np.ndarray:
+    """A phi-ordered state on the engine's padded grid (flat float32)."""
+    n1, n2, n_l = model.shape
+    out = np.zeros((n_l + 2, n2 + 2, n1 + 2), np.float32)
+    out[1:-1, 1:-1, 1:-1] = np.asarray(x, dtype=np.float32).reshape((n_l, n2, n1))
+    return out.ravel()
+
+
+def _heat_arguments(inp: LayerInputs, model: ThermalModel, config: PlantConfig,
+                    power: np.ndarray) -> tuple:
+    """Arguments of the engine's thermal part (after the state): model, path, deposits."""
+    n1, n2, n_l = model.shape
+    rates, kf, limits = _engine_rates(model)
+    ptr, dep_at, dep_val, dep_own = _deposits(model, inp, config)
+    idx, w, gxw, gyw = _surface_stencil(model, inp.positions[1:])
+    pos = inp.positions[1:]
+    for p in (pos[np.argmin(pos[:, 0])], pos[np.argmax(pos[:, 0])],
+              pos[np.argmin(pos[:, 1])], pos[np.argmax(pos[:, 1])]):
+        model.element_of(p)                   # the model's range check
+    d1 = np.floor((pos[:, 0] - model.origin[0]) / model.spacing[0]).astype(np.int64)
+    d2 = np.floor((pos[:, 1] - model.origin[1]) / model.spacing[1]).astype(np.int64)
+    spot_at = _padded_index(model, model.top_indices[d1 + d2 * n1]).astype(np.int64)
+    return (rates, (n_l, n2, n1), kf, limits, model.dt, TRACK_BOX, TRACK_BOX_RECENTRE,
+            inp.track[1:].astype(np.int64), d2 + 1, np.asarray(inp.idle, float), ptr, dep_at,
+            dep_val, dep_own, _padded_index(model, idx).astype(np.int64), w, gxw, gyw,
+            spot_at, np.asarray(power, dtype=float))
+
+
 def _simulate_fast(inp: LayerInputs, model: ThermalModel, state: PlantState,
                    config: PlantConfig, rng: Optional[np.random.Generator],
                    ren: FrameRenderer, t_wall: float) -> LayerResult:
@@ -1005,30 +1033,19 @@ def _simulate_fast(inp: LayerInputs, model: ThermalModel, state: PlantState,
     from . import plant_engine
     n_t = inp.num_samples
     ny, nx = config.render.camera.shape
-    n1, n2, n_l = model.shape
     frames = np.empty((n_t, ny, nx), dtype=np.uint8)
     bg = np.zeros(n_t)
     grad = np.zeros((n_t, 2))
     spot = np.zeros(n_t)
-    x = np.zeros((n_l + 2, n2 + 2, n1 + 2), np.float32)
-    x[1:-1, 1:-1, 1:-1] = np.asarray(state.x, dtype=np.float32).reshape((n_l, n2, n1))
-    x = x.ravel()
+    x = _padded_state(model, state.x)
     nz = config.render.noise
     if nz.enabled and rng is None:
         raise ValueError('rng (numpy.random.Generator) is required when noise is enabled')
-    t_th = 0.0
+    t_setup = 0.0
     if n_t:
         t0 = time.perf_counter()
-        rates, kf, limits = _engine_rates(model)
-        ptr, dep_at, dep_val, dep_own = _deposits(model, inp, config)
-        idx, w, gxw, gyw = _surface_stencil(model, inp.positions[1:])
-        pos = inp.positions[1:]
-        for p in (pos[np.argmin(pos[:, 0])], pos[np.argmax(pos[:, 0])],
-                  pos[np.argmin(pos[:, 1])], pos[np.argmax(pos[:, 1])]):
-            model.element_of(p)                   # the model's range check
-        d1 = np.floor((pos[:, 0] - model.origin[0]) / model.spacing[0]).astype(np.int64)
-        d2 = np.floor((pos[:, 1] - model.origin[1]) / model.spacing[1]).astype(np.int64)
-        spot_at = _padded_index(model, model.top_indices[d1 + d2 * n1]).astype(np.int64)
+        heat = _heat_arguments(inp, model, config,
+                               np.atleast_1d(config.effective_power(inp.power)))
         if nz.enabled:
             draws, blobs = plant_engine.draw_noise(
                 rng, n_t, nz.subpixel, nz.bank_size, nz.spatter_rate,
@@ -1041,36 +1058,91 @@ def _simulate_fast(inp: LayerInputs, model: ThermalModel, state: PlantState,
         directions = inp.direction[1:]
         # one kernel per (direction, sub-pixel cell), as the renderer keys its cache
         keys = np.stack([np.round(directions % (2 * math.pi), 4), cells], axis=1)
-        uniq, first, kern_of = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+        _, first, kern_of = np.unique(keys, axis=0, return_index=True, return_inverse=True)
         stack = []
         for q in first:
             off = ren.cell_offset(int(cells[q])) if nz.enabled else (0.0, 0.0)
             stack.append((ren.kernel(inp.velocity, float(directions[q]), off),)
                          + ren.lit_boxes(inp.velocity, float(directions[q]), off))
-        kern_of = np.asarray(kern_of, dtype=np.int64).ravel()
         tab = ren.tables()
-        kernels = np.stack([q[0] for q in stack])
-        levels = np.stack([q[1] for q in stack])
-        boxes = np.stack([q[2] for q in stack])
         cam = config.render.camera
-        eff = np.atleast_1d(config.effective_power(inp.power)).astype(float)
-        t_th = time.perf_counter() - t0
+        t_setup = time.perf_counter() - t0
         plant_engine.run_frames(
-            x, rates, (n_l, n2, n1), kf, limits, model.dt, TRACK_BOX, TRACK_BOX_RECENTRE,
-            inp.track[1:].astype(np.int64), d2 + 1, np.asarray(inp.idle, float), ptr, dep_at,
-            dep_val, dep_own, _padded_index(model, idx).astype(np.int64), w, gxw, gyw,
-            spot_at, eff,
-            nz.enabled, draws, blobs, nz.power_jitter, nz.position_jitter, nz.shot_noise,
-            float((cam.dn_per_electron * nz.read_noise) ** 2), cam.black_level,
-            cam.dn_per_electron, tab['bank'], kernels, kern_of, levels, boxes, tab['margin'],
-            np.cos(directions), np.sin(directions), config.render.orientation == 'scan',
-            tab['fx'], tab['fy'], float(config.render.gradient_radius), tab['t_lo'],
-            tab['inv_step'], tab['lut_dn'],
-            tab['lut_slope'], ren.dark_values(), frames, bg, grad, spot)
-    x = x.reshape((n_l + 2, n2 + 2, n1 + 2))[1:-1, 1:-1, 1:-1].astype(float).ravel()
+            x, *heat, nz.enabled, draws, blobs, nz.power_jitter, nz.position_jitter,
+            nz.shot_noise, float((cam.dn_per_electron * nz.read_noise) ** 2), cam.black_level,
+            cam.dn_per_electron, tab['bank'], np.stack([q[0] for q in stack]),
+            np.asarray(kern_of, dtype=np.int64).ravel(), np.stack([q[1] for q in stack]),
+            np.stack([q[2] for q in stack]), tab['margin'], np.cos(directions),
+            np.sin(directions), config.render.orientation == 'scan', tab['fx'], tab['fy'],
+            float(config.render.gradient_radius), tab['t_lo'], tab['inv_step'],
+            tab['lut_dn'], tab['lut_slope'], ren.dark_values(), frames, bg, grad, spot)
+    x = _engine_state(model, x)
     wall = time.perf_counter() - t_wall
+    # one compiled loop does both: its time counts as thermal, the set-up as rendering
     return LayerResult(state.layer, frames, inp.positions, inp.power, bg, grad, spot, x,
-                       inp.scan_time, t_th, wall - t_th, wall)
+                       inp.scan_time, wall - t_setup, t_setup, wall)
+
+
+def _engine_state(model: ThermalModel, x: np.ndarray) -> np.ndarray:
+    """The engine's padded state as a phi-ordered float64 vector."""
+    n1, n2, n_l = model.shape
+    return x.reshape((n_l + 2, n2 + 2, n1 + 2))[1:-1, 1:-1, 1:-1].astype(float).ravel()
+
+
+@dataclass
+class CarriedHeat:
+    """Heat of earlier tracks at each frame's spot, per watt (:func:`carried_heat`).
+
+    Attributes
+    ----------
+    inputs : LayerInputs
+        The sampled job.
+    background : numpy.ndarray, shape (N_t,)
+        Background rise at ``p(k+1)`` [K] with every interval at 1 W (the renderer's
+        background of the plant: all heat but the frame's own track's).
+    gradient : numpy.ndarray, shape (N_t, 2)
+        Its gradient [K/mm].
+    """
+
+    inputs: LayerInputs
+    background: np.ndarray
+    gradient: np.ndarray
+
+
+def carried_heat(job: jobfile.ScanJob, state: PlantState,
+                 config: Optional[PlantConfig] = None,
+                 power: Optional[np.ndarray] = None) -> CarriedHeat:
+    """Run a layer's heat only (no frames) with the compiled engine.
+
+    Parameters
+    ----------
+    job : pbf_core.jobfile.ScanJob
+        The layer's job (its path and timing; its powers unless ``power`` is given).
+    state : PlantState
+        State at the start of the layer.
+    config : PlantConfig, optional
+        The thermal settings (render settings unused).
+    power : array_like, optional
+        Power of each camera interval [W], as run (after any absorptivity curve); default 1.
+
+    Returns
+    -------
+    CarriedHeat
+    """
+    from . import plant_engine
+    config = config if config is not None else PlantConfig()
+    inp = layer_inputs(job, config)
+    n_t = inp.num_samples
+    bg = np.zeros(n_t)
+    grad = np.zeros((n_t, 2))
+    if n_t:
+        model = _model(state.part, state.layer, state.origin, state.shape, config)
+        power = np.ones(n_t) if power is None else np.broadcast_to(
+            np.asarray(power, dtype=float), (n_t,))
+        plant_engine.run_heat(_padded_state(model, state.x),
+                              *_heat_arguments(inp, model, config, power), bg, grad,
+                              np.zeros(n_t))
+    return CarriedHeat(inp, bg, grad)
 
 
 def compile_engine() -> float:
@@ -1094,6 +1166,7 @@ def compile_engine() -> float:
                                                     noise=replace(config.render.noise,
                                                                   enabled=False)))
         simulate_layer(job, new_build(part, config), config, layer_rng(0, 0))
+    carried_heat(job, new_build(part, PlantConfig()))
     return time.perf_counter() - t0
 
 

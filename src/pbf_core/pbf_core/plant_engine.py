@@ -30,7 +30,8 @@ import math
 import numba as nb
 import numpy as np
 
-__all__ = ['dark_bank', 'draw_noise', 'run_frames', 'NOISE_FIELDS']
+__all__ = ['dark_bank', 'draw_noise', 'impulse_top', 'run_frames', 'run_heat',
+           'NOISE_FIELDS']
 
 _F0 = np.float32(0.0)
 _F255 = np.float32(255.0)
@@ -335,6 +336,104 @@ def _frame(out, ker, margin, dy, dx, p, bg, gx, gy, fx, fy, t_lo, inv_step, lut_
 
 
 @nb.njit(cache=True, nogil=True)
+def _heat_frame(k, x, y, avg, xt, yt, band, rates, shape, kf, limits, dt, box, recentre,
+                track, row, idle, dep_ptr, dep_at, dep_val, dep_own, st_idx, st_w, st_gx,
+                st_gy, eff_power):
+    """Thermal part of frame ``k``: deposit, laser-off time, background at the spot.
+
+    ``band`` holds ``(track, first row, end row, centre row)`` of the current track's band
+    between calls. Returns the background [K] and its gradient [K/mm].
+    """
+    n_l, n2, n1 = shape
+    s1 = n1 + 2
+    s2 = s1 * (n2 + 2)
+    ktop = n_l
+    rows_all = n2 + 2
+    # the current track's band of rows: a new track restarts it, a spot near its edge moves
+    # it (rows that leave the band are cleared)
+    j = row[k]
+    if track[k] != band[0] or abs(j - band[3]) > box - recentre:
+        nj0, nj1 = max(1, j - box), min(n2 + 1, j + box + 1)
+        new = track[k] != band[0]
+        for jj in range(band[1], band[2]):
+            if new or not nj0 <= jj < nj1:
+                for arr in (xt, yt):
+                    _rows(arr, arr, 1, ktop + 1, jj, jj + 1, s1, s2, 0, 0.0)
+        band[0], band[1], band[2], band[3] = track[k], nj0, nj1, j
+    bj0, bj1 = band[1], band[2]
+    a, b = dep_ptr[k], dep_ptr[k + 1]
+    at = dep_at[a:b]
+    val = dep_val[a:b] * np.float32(eff_power[k])
+    own = dep_own[a:b]
+    _advance(x, y, avg, rates, dt, limits, kf, ktop, 0, rows_all, s1, s2, True, at, val)
+    _advance_top(xt, yt, rates, dt, limits, kf, ktop, bj0, bj1, s1, s2, at[own], val[own])
+    if idle[k] > 0.0:
+        _advance(x, y, avg, rates, idle[k], limits, kf, ktop, 0, rows_all, s1, s2, True,
+                 at[:0], val[:0])
+        _advance_top(xt, yt, rates, idle[k], limits, kf, ktop, bj0, bj1, s1, s2, at[:0],
+                     val[:0])
+    bgv = 0.0
+    gxv = 0.0
+    gyv = 0.0
+    for c in range(4):
+        e = st_idx[k, c]
+        v = float(x[e] - xt[e])
+        bgv += v * st_w[k, c]
+        gxv += v * st_gx[k, c]
+        gyv += v * st_gy[k, c]
+    return bgv, gxv, gyv
+
+
+@nb.njit(cache=True, nogil=True)
+def impulse_top(x, rates, shape, kf, limits, dt, src_at, src_val, lags, centre, reach):
+    """Top-plane rise around ``centre`` after a deposit held for the first period.
+
+    Returns ``out[n, j, i]``, lag ``n + 1``, element ``(centre + i - reach, centre + j -
+    reach)`` of the (square) window.
+    """
+    n_l, n2, n1 = shape
+    s1 = n1 + 2
+    s2 = s1 * (n2 + 2)
+    y = np.zeros(x.shape[0], np.float32)
+    avg = np.zeros(x.shape[0], np.float32)
+    side = 2 * reach + 1
+    out = np.zeros((lags, side, side))
+    for n in range(lags):
+        if n == 0:
+            _advance(x, y, avg, rates, dt, limits, kf, n_l, 0, n2 + 2, s1, s2, True, src_at,
+                     src_val)
+        else:
+            _advance(x, y, avg, rates, dt, limits, kf, n_l, 0, n2 + 2, s1, s2, True,
+                     src_at[:0], src_val[:0])
+        for j in range(side):
+            base = n_l * s2 + (centre + j - reach + 1) * s1 + centre - reach + 1
+            for i in range(side):
+                out[n, j, i] = x[base + i]
+    return out
+
+
+@nb.njit(cache=True, nogil=True)
+def run_heat(x, rates, shape, kf, limits, dt, box, recentre, track, row, idle, dep_ptr,
+             dep_at, dep_val, dep_own, st_idx, st_w, st_gx, st_gy, spot_at, eff_power,
+             background, gradient, spot):
+    """The thermal part of :func:`run_frames` alone (no frames): background at every spot."""
+    n = x.shape[0]
+    y = np.zeros(n, np.float32)
+    avg = np.zeros(n, np.float32)
+    xt = np.zeros(n, np.float32)
+    yt = np.zeros(n, np.float32)
+    band = np.array([-1, 0, 0, 0], np.int64)
+    for k in range(eff_power.shape[0]):
+        bgv, gxv, gyv = _heat_frame(k, x, y, avg, xt, yt, band, rates, shape, kf, limits, dt,
+                                    box, recentre, track, row, idle, dep_ptr, dep_at, dep_val,
+                                    dep_own, st_idx, st_w, st_gx, st_gy, eff_power)
+        background[k] = bgv
+        gradient[k, 0] = gxv
+        gradient[k, 1] = gyv
+        spot[k] = float(x[spot_at[k]])
+
+
+@nb.njit(cache=True, nogil=True)
 def run_frames(x, rates, shape, kf, limits, dt, box, recentre, track, row, idle,
                dep_ptr, dep_at, dep_val, dep_own, st_idx, st_w, st_gx, st_gy, spot_at,
                eff_power, noise_on, draws, blobs, power_jitter, position_jitter, shot,
@@ -348,62 +447,24 @@ def run_frames(x, rates, shape, kf, limits, dt, box, recentre, track, row, idle,
     marks the deposits on the frame's own track), then cools for ``idle[k]``; its background
     is ``x - x_trk`` over the stencil ``st_*`` at the spot (top-plane indices).
     """
-    n_l, n2, n1 = shape
-    s1 = n1 + 2
-    s2 = s1 * (n2 + 2)
-    ktop = n_l
     n = x.shape[0]
     y = np.zeros(n, np.float32)
     avg = np.zeros(n, np.float32)
     xt = np.zeros(n, np.float32)
     yt = np.zeros(n, np.float32)
-    n_frames = eff_power.shape[0]
+    band = np.array([-1, 0, 0, 0], np.int64)
     ny, nx = frames.shape[1], frames.shape[2]
     sig = np.empty((ny, nx), np.float32)
     roi = np.zeros(4, np.int64)
-    cur = -1
-    bj0 = bj1 = 0
-    cj = 0
-    rows_all = n2 + 2
-    for k in range(n_frames):
-        # the current track's band of rows: a new track restarts it, a spot near its edge
-        # moves it (rows that leave the band are cleared)
-        j = row[k]
-        if track[k] != cur or abs(j - cj) > box - recentre:
-            nj0, nj1 = max(1, j - box), min(n2 + 1, j + box + 1)
-            new = track[k] != cur
-            for jj in range(bj0, bj1):
-                if new or not nj0 <= jj < nj1:
-                    for arr in (xt, yt):
-                        _rows(arr, arr, 1, ktop + 1, jj, jj + 1, s1, s2, 0, 0.0)
-            bj0, bj1 = nj0, nj1
-            cj = j
-            cur = track[k]
-        a, b = dep_ptr[k], dep_ptr[k + 1]
-        u = eff_power[k]
-        at = dep_at[a:b]
-        val = dep_val[a:b] * np.float32(u)
-        own = dep_own[a:b]
-        _advance(x, y, avg, rates, dt, limits, kf, ktop, 0, rows_all, s1, s2, True, at, val)
-        _advance_top(xt, yt, rates, dt, limits, kf, ktop, bj0, bj1, s1, s2, at[own], val[own])
-        if idle[k] > 0.0:
-            _advance(x, y, avg, rates, idle[k], limits, kf, ktop, 0, rows_all, s1, s2, True,
-                     at[:0], val[:0])
-            _advance_top(xt, yt, rates, idle[k], limits, kf, ktop, bj0, bj1, s1, s2, at[:0],
-                         val[:0])
-        bgv = 0.0
-        gxv = 0.0
-        gyv = 0.0
-        for c in range(4):
-            e = st_idx[k, c]
-            v = float(x[e] - xt[e])
-            bgv += v * st_w[k, c]
-            gxv += v * st_gx[k, c]
-            gyv += v * st_gy[k, c]
+    for k in range(eff_power.shape[0]):
+        bgv, gxv, gyv = _heat_frame(k, x, y, avg, xt, yt, band, rates, shape, kf, limits, dt,
+                                    box, recentre, track, row, idle, dep_ptr, dep_at, dep_val,
+                                    dep_own, st_idx, st_w, st_gx, st_gy, eff_power)
         background[k] = bgv
         gradient[k, 0] = gxv
         gradient[k, 1] = gyv
         spot[k] = float(x[spot_at[k]])
+        u = eff_power[k]
         gx, gy = gxv, gyv
         if rotate:
             gx = cos_d[k] * gxv + sin_d[k] * gyv

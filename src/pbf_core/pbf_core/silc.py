@@ -35,7 +35,7 @@ import dataclasses
 import json
 import math
 from pathlib import Path
-from typing import Dict, Optional, Tuple, Union
+from typing import Callable, Dict, Optional, Tuple, TYPE_CHECKING, Union
 
 import numpy as np
 
@@ -43,21 +43,28 @@ from scipy import ndimage
 
 from . import regions
 from .grid import VoxelGrid
+from .model_law import LawSettings, model_update, ModelLawState
+
+if TYPE_CHECKING:
+    from .control_model import LayerControlModel
 from .voxelize import atomic_write
 
 __all__ = [
-    'REFERENCE_AUTO', 'STATE_FILENAME', 'CONFIG_DESCRIPTIONS', 'SilcConfig', 'SilcState',
+    'LAWS', 'REFERENCE_AUTO', 'STATE_FILENAME', 'CONFIG_DESCRIPTIONS', 'SilcConfig', 'SilcState',
     'PowerTable', 'SilcUpdate', 'SilcController', 'SafeTable', 'silc_step', 'limit_power',
     'safe_table', 'grids_match',
 ]
 
 REFERENCE_AUTO = 'auto'
+LAWS = ('p', 'model')
+"""Learning laws: the paper's P-type and the model-based one (:mod:`pbf_core.model_law`)."""
 """Value of ``SilcConfig.reference`` that picks y_d from the last open-loop layer."""
 
 STATE_FILENAME = 'silc_state.json'
 """File name of the controller state inside a state directory."""
 
-_STATE_VERSION = 1
+_STATE_VERSION = 2
+_READABLE_VERSIONS = (1, 2)
 
 CONFIG_DESCRIPTIONS: Dict[str, str] = {
     'gamma': 'learning gain gamma [W/px], > 0',
@@ -71,6 +78,18 @@ CONFIG_DESCRIPTIONS: Dict[str, str] = {
                   '(inf = no limit)',
     'lowpass_sigma': 'Gaussian low-pass of the update, sigma in voxels, >= 0 (0 = off)',
     'interior_depth': "voxels from the part edge to count as interior for 'auto', >= 0",
+    'law': "learning law: 'p' (the paper's P-type, u + gamma e) or 'model' (norm-optimal on "
+           "the layer's control model, scales learned from the maps)",
+    'model_penalty': "model law: penalty on the power change relative to the squared gain, "
+                     "> 0 (0.25: 80 % of the predicted step a layer)",
+    'model_first_penalty': 'model law: the penalty of the first update, made with the '
+                           'prior gain alone, > 0',
+    'model_prior_elasticity': 'model law: area elasticity that sets the prior own-power '
+                              'gain (elasticity x median map / nominal power), > 0',
+    'model_prior_weight': 'model law: weight of that prior in the gain regression '
+                          '[voxel W^2], > 0',
+    'model_forgetting': 'model law: forgetting factor of the scale estimates per layer, '
+                        'in (0, 1]',
 }
 """One-line description of each :class:`SilcConfig` field (for parameter descriptors)."""
 
@@ -134,6 +153,12 @@ class SilcConfig:
     max_change: float = 25.0
     lowpass_sigma: float = 0.0
     interior_depth: int = regions.DEFAULT_DEPTH
+    law: str = 'p'
+    model_penalty: float = 0.25
+    model_first_penalty: float = 1.0
+    model_prior_elasticity: float = 2.0
+    model_prior_weight: float = 25.0
+    model_forgetting: float = 0.7
 
     def __post_init__(self) -> None:
         """Validate and normalise the fields."""
@@ -181,6 +206,27 @@ class SilcConfig:
             raise ValueError(
                 f'interior_depth must be an integer >= 0, got {self.interior_depth!r}')
         setf('interior_depth', int(self.interior_depth))
+        if self.law not in LAWS:
+            raise ValueError(f'law must be one of {LAWS}, got {self.law!r}')
+        for name in ('model_penalty', 'model_first_penalty', 'model_prior_elasticity',
+                     'model_prior_weight'):
+            value = getattr(self, name)
+            if not _is_number(value) or not math.isfinite(value) or value <= 0:
+                raise ValueError(f'{name} must be a finite number > 0, got {value!r}')
+            setf(name, float(value))
+        fg = self.model_forgetting
+        if not _is_number(fg) or not 0 < fg <= 1:
+            raise ValueError(f'model_forgetting must be in (0, 1], got {fg!r}')
+        setf('model_forgetting', float(fg))
+
+    def law_settings(self) -> LawSettings:
+        """Return the settings of the model-based law."""
+        return LawSettings(penalty=self.model_penalty, first_penalty=self.model_first_penalty,
+                           prior_elasticity=self.model_prior_elasticity,
+                           prior_weight=self.model_prior_weight,
+                           forgetting=self.model_forgetting, nominal_power=self.nominal_power,
+                           min_power=self.min_power, max_power=self.max_power,
+                           max_change=self.max_change)
 
     @property
     def auto_reference(self) -> bool:
@@ -343,6 +389,8 @@ class SilcState:
         The grid of the table (None until the first map).
     config : dict
         :meth:`SilcConfig.to_dict` of the run that wrote the state (informative).
+    law : ModelLawState
+        The model-based law's memory (scales, regression sums, the last map).
     """
 
     power: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
@@ -351,6 +399,7 @@ class SilcState:
     last_layer: Optional[int] = None
     grid: Optional[VoxelGrid] = None
     config: Dict = dataclasses.field(default_factory=dict)
+    law: ModelLawState = dataclasses.field(default_factory=ModelLawState)
 
     @property
     def table_layer(self) -> int:
@@ -368,14 +417,16 @@ class SilcState:
             'power': [float(v) for v in np.asarray(self.power, dtype=np.float64)],
             'learned': [bool(v) for v in np.asarray(self.learned, dtype=bool)],
             'config': self.config,
+            'law': self.law.to_dict(),
         }
 
     @classmethod
     def from_dict(cls, data: Dict) -> 'SilcState':
         """Inverse of :meth:`to_dict`; raises ``ValueError`` on an inconsistent state."""
         version = data.get('version')
-        if version != _STATE_VERSION:
-            raise ValueError(f'SILC state version must be {_STATE_VERSION}, got {version!r}')
+        if version not in _READABLE_VERSIONS:
+            raise ValueError(f'SILC state version must be one of {_READABLE_VERSIONS}, got '
+                             f'{version!r}')
         grid = None if data.get('grid') is None else VoxelGrid.from_dict(data['grid'])
         power = np.asarray(data['power'], dtype=np.float64)
         learned = np.asarray(data['learned'], dtype=bool)
@@ -388,7 +439,8 @@ class SilcState:
         last = data.get('last_layer')
         return cls(power=power, learned=learned, reference=None if ref is None else float(ref),
                    last_layer=None if last is None else int(last), grid=grid,
-                   config=dict(data.get('config') or {}))
+                   config=dict(data.get('config') or {}),
+                   law=ModelLawState.from_dict(data.get('law')))
 
     def save(self, path: Union[str, Path]) -> Path:
         """Write the state as JSON atomically (temp file, fsync, ``os.replace``)."""
@@ -561,7 +613,9 @@ class SilcController:
         return None, 'auto reference: no measured voxel, table kept'
 
     def update(self, layer: int, y_s: np.ndarray, grid: Optional[VoxelGrid] = None,
-               part_mask: Optional[np.ndarray] = None) -> SilcUpdate:
+               part_mask: Optional[np.ndarray] = None,
+               models: Optional[Callable[[int], Optional['LayerControlModel']]] = None
+               ) -> SilcUpdate:
         """Learn the table of layer ``layer + 1`` from the voxel map of ``layer``.
 
         Parameters
@@ -576,6 +630,11 @@ class SilcController:
             Voxels of the part in this layer, row-major or ``(ny, nx)``; default
             the voxels with a finite value. Used for the 'auto' reference and to
             ignore values outside the part.
+        models : callable, optional
+            ``models(l)``: the control model of layer ``l``'s path
+            (:func:`pbf_core.control_model.layer_model`), or None when unknown. The
+            model-based law needs it for this layer and the next; without it (or when it
+            returns None for this layer) the update is the P-type one, and the note says so.
 
         Returns
         -------
@@ -628,25 +687,41 @@ class SilcController:
         error_rms = math.nan
         target = np.full(g.num_voxels, np.nan)
         reference = st.reference
+        model_now = models(layer) if (c.law == 'model' and models is not None) else None
         if layer + 1 < c.start_layer:
             target[:] = c.nominal_power
             note = f'open loop: control starts at layer {c.start_layer}'
+            if model_now is not None:       # the open-loop maps teach the model's scales
+                law = model_update(st.law, c.law_settings(), layer,
+                                   np.where(valid, y, np.nan), valid, old, model_now, None,
+                                   None, control=False)
+                note = f'{note}; {law.note}'
         else:
             if reference is None:
                 reference, note = self._auto_reference(y, part, valid, g)
             if reference is not None and valid.any():
                 with np.errstate(over='ignore', invalid='ignore'):
                     e = np.where(valid, reference - np.where(valid, y, 0.0), 0.0)
-                    du = c.gamma * e
                     error_rms = float(np.sqrt(np.mean(e[valid] ** 2)))
-                du = self._lowpass(du, valid, g)
-                with np.errstate(over='ignore', invalid='ignore'):
-                    target = np.where(valid, old + du, np.nan)
-                controlled = True
+                if model_now is not None:
+                    law = model_update(st.law, c.law_settings(), layer,
+                                       np.where(valid, y, np.nan), valid, old, model_now,
+                                       models(layer + 1), reference, control=True)
+                    target = law.target
+                    controlled = law.controlled
+                    note = f'{note}; {law.note}' if note else law.note
+                else:
+                    with np.errstate(over='ignore', invalid='ignore'):
+                        du = self._lowpass(c.gamma * e, valid, g)
+                        target = np.where(valid, old + du, np.nan)
+                    controlled = True
+                    if c.law == 'model':
+                        note = (f'{note}; ' if note else '') + (
+                            f'model law: no model of layer {layer}, P-type step')
         new = limit_power(old, target, c.min_power, c.max_power, c.max_change)
         st.power = new
         if controlled:
-            st.learned = st.learned | valid
+            st.learned = st.learned | (np.isfinite(target) & part)
         st.reference = reference
         st.last_layer = layer
         return SilcUpdate(

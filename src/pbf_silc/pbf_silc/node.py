@@ -20,7 +20,8 @@ from typing import Any, Mapping, Optional
 
 import numpy as np
 from pbf_core import run_files
-from pbf_core.silc import SilcConfig, SilcController
+from pbf_core.control_model import ModelConfig
+from pbf_core.silc import CONFIG_DESCRIPTIONS, LAWS, SilcConfig, SilcController
 from pbf_interfaces.msg import PowerTable, VoxelMap
 from pbf_tools import qos
 from pbf_tools.conversions import float32_field, grid_from_msg, power_table_msg
@@ -42,6 +43,8 @@ def _reference_check(value: str) -> Optional[str]:
     return None
 
 
+_MODEL = ModelConfig()
+
 PARAMS = (
     Param('gamma', 0.2, 'learning gain gamma [W/px] of u(l+1) = u(l) + gamma (y_d - y(l))',
           1e-6, 100.0),
@@ -61,6 +64,22 @@ PARAMS = (
           0.0, 100.0),
     Param('interior_depth', 3, "edge distance of the interior voxels used by 'auto' [voxels]",
           0, 1000, read_only=True),
+    Param('law', 'p', CONFIG_DESCRIPTIONS['law'], choices=LAWS, read_only=True),
+    Param('model_penalty', 0.25, CONFIG_DESCRIPTIONS['model_penalty'], 1e-6, 1e6),
+    Param('model_first_penalty', 1.0, CONFIG_DESCRIPTIONS['model_first_penalty'], 1e-6, 1e6),
+    Param('model_prior_elasticity', 2.0, CONFIG_DESCRIPTIONS['model_prior_elasticity'], 1e-3,
+          100.0, read_only=True),
+    Param('model_prior_weight', 25.0, CONFIG_DESCRIPTIONS['model_prior_weight'], 1e-6, 1e9,
+          read_only=True),
+    Param('model_forgetting', 0.7, CONFIG_DESCRIPTIONS['model_forgetting'], 1e-3, 1.0,
+          read_only=True),
+    Param('model_conductivity', _MODEL.conductivity, 'model law: thermal conductivity of the '
+          "control model [W/(m K)] (the model's own guess, not the plant's)", 1e-3, 1e4,
+          read_only=True),
+    Param('model_diffusivity', _MODEL.diffusivity, 'model law: thermal diffusivity of the '
+          'control model [mm^2/s]', 1e-3, 1e4, read_only=True),
+    Param('model_absorptivity', _MODEL.absorptivity, 'model law: absorptivity of the control '
+          'model', 1e-3, 1.0, read_only=True),
     Param('state_dir', 'silc_state', 'folder of the saved controller state (resumed on start)',
           read_only=True),
     Param('output_dir', '', "folder for power_<layer>.npz of every published table ('' = none)",
@@ -74,7 +93,17 @@ def silc_config(v: Mapping[str, Any]) -> SilcConfig:
         gamma=v['gamma'], reference=v['reference'], start_layer=v['start_layer'],
         nominal_power=v['nominal_power'], min_power=v['min_power'],
         max_power=v['max_power'], max_change=v['max_change'],
-        lowpass_sigma=v['lowpass_sigma'], interior_depth=v['interior_depth'])
+        lowpass_sigma=v['lowpass_sigma'], interior_depth=v['interior_depth'], law=v['law'],
+        model_penalty=v['model_penalty'], model_first_penalty=v['model_first_penalty'],
+        model_prior_elasticity=v['model_prior_elasticity'],
+        model_prior_weight=v['model_prior_weight'], model_forgetting=v['model_forgetting'])
+
+
+def model_config(v: Mapping[str, Any]) -> ModelConfig:
+    """Return the control model's physics of the values of PARAMS."""
+    return ModelConfig(conductivity=v['model_conductivity'],
+                       diffusivity=v['model_diffusivity'],
+                       absorptivity=v['model_absorptivity'])
 
 
 class SilcNode(Node):

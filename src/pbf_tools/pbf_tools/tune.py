@@ -92,7 +92,8 @@ def loop_setup(config: RunConfig, run_dir: Path) -> 'LoopSetup':
                      silc=silc.silc_config(s), job_options=bridge.job_options(b),
                      max_change=b['max_change'], laser_range=(p['min_power'], p['max_power']),
                      accumulator=vox.accumulator_options(v), sampling=v['sampling'],
-                     seed=p['seed'], first_layer=b['first_layer'], end_layer=end_layer)
+                     seed=p['seed'], first_layer=b['first_layer'], end_layer=end_layer,
+                     model=silc.model_config(s))
 
 
 def run_offline(config: RunConfig, run_dir: Path, label: str = '',
