@@ -33,11 +33,11 @@ from typing import Callable, Dict, List, Mapping, Optional, Tuple, Union
 import numpy as np
 
 from . import jobfile, plant, run_files
+from .control_model import ModelConfig, PlannedModels
 from .geometry import Part
 from .grid import VoxelGrid
 from .render import FrameRenderer
 from .scanpath import plan_layer, ScanParams
-from .control_model import ModelConfig, PlannedModels
 from .silc import PowerTable, safe_table, SilcConfig, SilcController
 from .voxelize import job_accumulator, LayerResult, save_layer_npz
 

@@ -307,4 +307,5 @@ def model_update(state: ModelLawState, settings: LawSettings, layer: int, y: np.
     after = e0 - gain @ step
     entry['predicted_rms'] = float(np.sqrt(np.mean(after ** 2)))
     state.updates += 1
-    return ModelUpdate(target, True, note + f'; predicted next-layer RMS {entry["predicted_rms"]:.2f} px')
+    return ModelUpdate(target, True,
+                       f'{note}; predicted next-layer RMS {entry["predicted_rms"]:.2f} px')

@@ -999,7 +999,7 @@ def _deposits(model: ThermalModel, inp: LayerInputs, config: PlantConfig):
 
 
 def _padded_state(model: ThermalModel, x: np.ndarray) -> np.ndarray:
-    """A phi-ordered state on the engine's padded grid (flat float32)."""
+    """Return a phi-ordered state on the engine's padded grid (flat float32)."""
     n1, n2, n_l = model.shape
     out = np.zeros((n_l + 2, n2 + 2, n1 + 2), np.float32)
     out[1:-1, 1:-1, 1:-1] = np.asarray(x, dtype=np.float32).reshape((n_l, n2, n1))
@@ -1084,7 +1084,7 @@ def _simulate_fast(inp: LayerInputs, model: ThermalModel, state: PlantState,
 
 
 def _engine_state(model: ThermalModel, x: np.ndarray) -> np.ndarray:
-    """The engine's padded state as a phi-ordered float64 vector."""
+    """Return the engine's padded state as a phi-ordered float64 vector."""
     n1, n2, n_l = model.shape
     return x.reshape((n_l + 2, n2 + 2, n1 + 2))[1:-1, 1:-1, 1:-1].astype(float).ravel()
 

@@ -416,7 +416,7 @@ def impulse_top(x, rates, shape, kf, limits, dt, src_at, src_val, lags, centre, 
 def run_heat(x, rates, shape, kf, limits, dt, box, recentre, track, row, idle, dep_ptr,
              dep_at, dep_val, dep_own, st_idx, st_w, st_gx, st_gy, spot_at, eff_power,
              background, gradient, spot):
-    """The thermal part of :func:`run_frames` alone (no frames): background at every spot."""
+    """Run the thermal part of :func:`run_frames` alone (no frames): the background."""
     n = x.shape[0]
     y = np.zeros(n, np.float32)
     avg = np.zeros(n, np.float32)

@@ -80,8 +80,8 @@ CONFIG_DESCRIPTIONS: Dict[str, str] = {
     'interior_depth': "voxels from the part edge to count as interior for 'auto', >= 0",
     'law': "learning law: 'p' (the paper's P-type, u + gamma e) or 'model' (norm-optimal on "
            "the layer's control model, scales learned from the maps)",
-    'model_penalty': "model law: penalty on the power change relative to the squared gain, "
-                     "> 0 (0.25: 80 % of the predicted step a layer)",
+    'model_penalty': 'model law: penalty on the power change relative to the squared gain, '
+                     '> 0 (0.25: 80 % of the predicted step a layer)',
     'model_first_penalty': 'model law: the penalty of the first update, made with the '
                            'prior gain alone, > 0',
     'model_prior_elasticity': 'model law: area elasticity that sets the prior own-power '
