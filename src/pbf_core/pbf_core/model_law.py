@@ -33,12 +33,13 @@ Units: W, px, K.
 
 from dataclasses import dataclass, field
 import math
-from typing import Dict, List, Optional
+from typing import Dict, List, Optional, TYPE_CHECKING
 
 import numpy as np
 from scipy.optimize import lsq_linear
 
-from .control_model import LayerControlModel
+if TYPE_CHECKING:
+    from .control_model import LayerControlModel
 
 __all__ = ['LawSettings', 'ModelLawState', 'ModelUpdate', 'bounded_ridge', 'model_update']
 
@@ -194,8 +195,8 @@ def _finite(value: Optional[float], fallback: Optional[float]) -> Optional[float
 
 
 def model_update(state: ModelLawState, settings: LawSettings, layer: int, y: np.ndarray,
-                 valid: np.ndarray, power: np.ndarray, model: LayerControlModel,
-                 model_next: Optional[LayerControlModel], reference: Optional[float],
+                 valid: np.ndarray, power: np.ndarray, model: 'LayerControlModel',
+                 model_next: Optional['LayerControlModel'], reference: Optional[float],
                  control: bool) -> ModelUpdate:
     """Learn the scales from the map of ``layer``, then (``control``) the next table.
 

@@ -16,12 +16,12 @@ the restarted node learns from the same (latched) map again.
 
 import math
 from pathlib import Path
-from typing import Any, Mapping, Optional
+from typing import Any, Mapping, Optional, TYPE_CHECKING
 
 import numpy as np
 from pbf_core import run_files
-from pbf_core.control_model import ModelConfig
 from pbf_core.silc import CONFIG_DESCRIPTIONS, LAWS, SilcConfig, SilcController
+from pbf_core.thermal import STEEL
 from pbf_interfaces.msg import PowerTable, VoxelMap
 from pbf_tools import qos
 from pbf_tools.conversions import float32_field, grid_from_msg, power_table_msg
@@ -29,6 +29,9 @@ from pbf_tools.noderun import run_node
 from pbf_tools.params import declare, Param
 from pbf_tools.worker import Job, Worker
 from rclpy.node import Node
+
+if TYPE_CHECKING:
+    from pbf_core.control_model import ModelConfig
 
 
 def _reference_check(value: str) -> Optional[str]:
@@ -43,7 +46,6 @@ def _reference_check(value: str) -> Optional[str]:
     return None
 
 
-_MODEL = ModelConfig()
 
 PARAMS = (
     Param('gamma', 0.2, 'learning gain gamma [W/px] of u(l+1) = u(l) + gamma (y_d - y(l))',
@@ -73,12 +75,12 @@ PARAMS = (
           read_only=True),
     Param('model_forgetting', 0.7, CONFIG_DESCRIPTIONS['model_forgetting'], 1e-3, 1.0,
           read_only=True),
-    Param('model_conductivity', _MODEL.conductivity, 'model law: thermal conductivity of the '
+    Param('model_conductivity', STEEL.conductivity * 1000.0, 'model law: thermal conductivity of the '
           "control model [W/(m K)] (the model's own guess, not the plant's)", 1e-3, 1e4,
           read_only=True),
-    Param('model_diffusivity', _MODEL.diffusivity, 'model law: thermal diffusivity of the '
+    Param('model_diffusivity', STEEL.diffusivity, 'model law: thermal diffusivity of the '
           'control model [mm^2/s]', 1e-3, 1e4, read_only=True),
-    Param('model_absorptivity', _MODEL.absorptivity, 'model law: absorptivity of the control '
+    Param('model_absorptivity', 0.35, 'model law: absorptivity of the control '
           'model', 1e-3, 1.0, read_only=True),
     Param('state_dir', 'silc_state', 'folder of the saved controller state (resumed on start)',
           read_only=True),
@@ -99,8 +101,9 @@ def silc_config(v: Mapping[str, Any]) -> SilcConfig:
         model_prior_weight=v['model_prior_weight'], model_forgetting=v['model_forgetting'])
 
 
-def model_config(v: Mapping[str, Any]) -> ModelConfig:
+def model_config(v: Mapping[str, Any]) -> 'ModelConfig':
     """Return the control model's physics of the values of PARAMS."""
+    from pbf_core.control_model import ModelConfig
     return ModelConfig(conductivity=v['model_conductivity'],
                        diffusivity=v['model_diffusivity'],
                        absorptivity=v['model_absorptivity'])
