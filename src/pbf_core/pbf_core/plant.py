@@ -37,11 +37,18 @@ element's centre (the build plate, solid, below layer 0); powder is removed
 
 Background and current track
 ----------------------------
-The state is carried as two parts, ``x = x_bg + x_trk``: ``x_trk`` is the response to the
-track the frame is on (a track ends at a jump or a turn of more than 10 degrees; then
-``x_trk`` is folded into ``x_bg``), ``x_bg`` the response to all earlier tracks. The renderer
-gets ``x_bg``, since its Rosenthal source holds the current track's own heat;
-``LayerResult.state`` and ``spot_temperature`` are the full ``x``. Two model steps per frame.
+The renderer gets the heat of every earlier track, ``x_bg = x - x_trk``, since its Rosenthal
+source holds the current track's own heat (a track ends at a jump or a turn of more than 10
+degrees); ``LayerResult.state`` and ``spot_temperature`` are the full ``x``.
+
+Two engines (``PlantConfig.engine``). ``'reference'`` steps ``x_bg`` and ``x_trk`` over the
+whole window with the core model, two model steps per frame. ``'fast'`` (default,
+:mod:`pbf_core.plant_engine`, compiled with numba) steps ``x`` once and ``x_trk`` only on
+the fast cells of a band of rows around the spot, takes the reference's sub-steps in the
+thin top cells and the cell under them and one step a period in the cells below (conserving
+heat), and renders with the same float32 chain and noise draws: about ten times faster,
+with backgrounds within ~1 K and per-layer region means within 1 % of the reference
+(``test_plant_engine.py``). :func:`carried_heat` runs the fast engine's heat alone.
 
 Power dependence: ``PlantConfig.absorptivity`` enters the mesh and the melt-pool source
 alike; ``absorptivity_curve`` (``'P:eta,...'``, :func:`parse_absorptivity_curve`) makes it a

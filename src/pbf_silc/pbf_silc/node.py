@@ -46,7 +46,6 @@ def _reference_check(value: str) -> Optional[str]:
     return None
 
 
-
 PARAMS = (
     Param('gamma', 0.2, 'learning gain gamma [W/px] of u(l+1) = u(l) + gamma (y_d - y(l))',
           1e-6, 100.0),
@@ -75,9 +74,9 @@ PARAMS = (
           read_only=True),
     Param('model_forgetting', 0.7, CONFIG_DESCRIPTIONS['model_forgetting'], 1e-3, 1.0,
           read_only=True),
-    Param('model_conductivity', STEEL.conductivity * 1000.0, 'model law: thermal conductivity of the '
-          "control model [W/(m K)] (the model's own guess, not the plant's)", 1e-3, 1e4,
-          read_only=True),
+    Param('model_conductivity', STEEL.conductivity * 1000.0, 'model law: thermal '
+          "conductivity of the control model [W/(m K)] (the model's own guess, not the "
+          "plant's)", 1e-3, 1e4, read_only=True),
     Param('model_diffusivity', STEEL.diffusivity, 'model law: thermal diffusivity of the '
           'control model [mm^2/s]', 1e-3, 1e4, read_only=True),
     Param('model_absorptivity', 0.35, 'model law: absorptivity of the control '
