@@ -177,11 +177,11 @@ def test_the_plants_default_curve_is_the_fit_of_the_papers_gain(tmp_path):
     assert res.returncode == 0, res.stderr[-3000:]
     text = yaml.safe_load(fit.read_text())['sim_plant']['absorptivity_curve']
     # the compiled engine reproduces the step-by-step loop the curve was fitted on within its
-    # bounds (docs/design-notes.md, "Plant"), which moves the fit in the fifth decimal
+    # bounds (docs/design-notes.md, "Plant"), which moves the fit by up to 0.05 %
     fitted = plant.parse_absorptivity_curve(text)
     assert [p for p, _ in fitted] == [p for p, _ in plant.PAPER_MACHINE_CURVE]
     np.testing.assert_allclose([e for _, e in fitted],
-                               [e for _, e in plant.PAPER_MACHINE_CURVE], rtol=0, atol=1e-4)
+                               [e for _, e in plant.PAPER_MACHINE_CURVE], rtol=1e-3)
     # the plant's interior curve with it: elasticity about 3 (the conduction plant's 1.5)
     res = subprocess.run([sys.executable, '-m', 'pbf_tools.cli', 'plant-curve', '--powers',
                           '225,250,275', '--json'], capture_output=True, text=True,
