@@ -21,7 +21,6 @@ exposure. ``--frames`` sets the layer length (default 6000).
 """
 
 import argparse
-import json
 import os
 from pathlib import Path
 import subprocess
@@ -31,16 +30,11 @@ import time
 
 os.environ.setdefault('PYLON_CAMEMU', '1')
 
+from benchlib import emit, ros_peer  # noqa: E402
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 CAMERA_RATE = 2000.0
-
-
-def emit(name, value, unit, baseline, ratio):
-    """Print one JSON result line."""
-    print(json.dumps({'name': name, 'value': round(value, 3), 'unit': unit,
-                      'baseline': round(baseline, 3), 'ratio': round(ratio, 3)}), flush=True)
 
 
 def write_frames(folder: Path, n: int) -> None:
@@ -69,10 +63,6 @@ def raw_rate(source, n: int) -> float:
 
 def run_node(params: dict, frames: int, timeout: float):
     """Start camera_node in a process, arm one layer, return (rate, latencies [s], sent)."""
-    import rclpy
-    from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.signals import SignalHandlerOptions
     from pbf_interfaces.msg import LayerDone, LayerJob, MeltPoolFrame
     from pbf_tools import qos
     from pbf_tools.procs import allocate_domain
@@ -86,12 +76,7 @@ def run_node(params: dict, frames: int, timeout: float):
     log = tempfile.TemporaryFile()
     proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
     os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-    ctx = Context()
-    rclpy.init(context=ctx, domain_id=lock.domain_id,
-               signal_handler_options=SignalHandlerOptions.NO)
-    node = rclpy.create_node('bench_camera_peer', context=ctx)
-    ex = SingleThreadedExecutor(context=ctx)
-    ex.add_node(node)
+    ctx, node, ex = ros_peer(lock.domain_id, 'bench_camera_peer')
     recv = []
     dones = []
     clock = node.get_clock()

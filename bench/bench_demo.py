@@ -19,7 +19,6 @@ Pass ``--quick`` to run 6 prism layers and 12 ellipsoid layers only.
 """
 
 import io
-import json
 from pathlib import Path
 import re
 import subprocess
@@ -27,14 +26,11 @@ import sys
 import tempfile
 import time
 
+from benchlib import emit
+
 
 LINE = re.compile(r'layer (\d+): (\d+) frames, scan ([\d.]+) s, thermal ([\d.]+) s, '
                   r'render ([\d.]+) s, publish ([\d.]+) s')
-
-
-def emit(name, value, unit, baseline, ratio):
-    print(json.dumps({'name': name, 'value': value, 'unit': unit, 'baseline': baseline,
-                      'ratio': ratio}), flush=True)
 
 
 def stamp(msg) -> float:
@@ -75,14 +71,13 @@ def run(name: str, args, out: Path) -> None:
     # LayerDone -> PowerTable: voxelizer finishing the frames still queued, its map and npz,
     # SILC's update, state and table files (each with fsync). Layer 0 also pays start-up.
     lat = {k: stamp(tables[k + 1]) - stamp(done[k]) for k in done if k + 1 in tables}
-    if k_big in lat:
-        emit(f'{name}_layer_end_latency_largest_ms', round(1e3 * lat[k_big], 1), 'ms', 100.0,
-             round(1e3 * lat[k_big] / 100.0, 3))
+    # Every row is printed, null when its layers have no table, so the README's rows stay.
     later = sorted(v for k, v in lat.items() if k > 0)
-    if later:
-        med = later[len(later) // 2]
-        emit(f'{name}_layer_end_latency_median_ms', round(1e3 * med, 1), 'ms', 100.0,
-             round(1e3 * med / 100.0, 3))
+    for what, value in (('largest', lat.get(k_big)),
+                        ('median', later[len(later) // 2] if later else None)):
+        ms = None if value is None else round(1e3 * value, 1)
+        emit(f'{name}_layer_end_latency_{what}_ms', ms, 'ms', 100.0,
+             None if ms is None else ms / 100.0)
     config = read_run_config(out)
     t0 = time.perf_counter()
     tune.run_offline(config, out.parent / f'{out.name}_offline', name, out=io.StringIO())

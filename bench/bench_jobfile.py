@@ -20,12 +20,10 @@ Run: ``PYTHONPATH=src/pbf_core python bench/bench_jobfile.py [--repeats N]``.
 """
 
 import argparse
-import json
-import math
 import os
 import tempfile
-import time
 
+from benchlib import best_of, emit
 from lxml import etree
 
 import numpy as np
@@ -33,87 +31,51 @@ import numpy as np
 from pbf_core import geometry, jobfile, scanpath
 
 
-def best_of(func, repeats):
-    """Return the smallest wall time [s] of ``repeats`` calls."""
-    best = math.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        func()
-        best = min(best, time.perf_counter() - t0)
-    return best
-
-
-def emit(name, value, unit, baseline, ratio):
-    """Print one JSON line."""
-    print(json.dumps({'name': name, 'value': round(value, 3), 'unit': unit,
-                      'baseline': round(baseline, 3), 'ratio': round(ratio, 2)}))
-
-
 def naive_render(job):
     """Build the same document by appending every element as its own string."""
-    s = ''
-    s += '<?xml version="1.0" encoding="UTF-8"?>\n'
-    s += '<Layer>\n'
-    s += '  <Header>\n'
-    s += '    <AmericaMakesSchemaVersion>' + job.schema_version + '</AmericaMakesSchemaVersion>\n'
-    s += '    <LayerNum>' + str(job.layer_num) + '</LayerNum>\n'
-    s += '    <LayerThickness>' + str(float(job.layer_thickness)) + '</LayerThickness>\n'
-    s += '    <DosingFactor>' + str(float(job.dosing_factor)) + '</DosingFactor>\n'
-    s += '  </Header>\n'
-    s += '  <VelocityProfileList>\n'
+    def leaf(depth, tag, value):
+        return '  ' * depth + '<' + tag + '>' + str(value) + '</' + tag + '>\n'
+
+    s = '<?xml version="1.0" encoding="UTF-8"?>\n<Layer>\n  <Header>\n'
+    for tag, value in (('AmericaMakesSchemaVersion', job.schema_version),
+                       ('LayerNum', job.layer_num),
+                       ('LayerThickness', float(job.layer_thickness)),
+                       ('DosingFactor', float(job.dosing_factor))):
+        s += leaf(2, tag, value)
+    s += '  </Header>\n  <VelocityProfileList>\n'
     for vp in job.velocity_profiles.values():
         s += '    <VelocityProfile>\n'
-        s += '      <ID>' + vp.profile_id + '</ID>\n'
-        s += '      <Velocity>' + str(float(vp.velocity)) + '</Velocity>\n'
-        s += '      <Mode>' + vp.mode + '</Mode>\n'
-        s += '      <LaserOnDelay>' + str(float(vp.laser_on_delay)) + '</LaserOnDelay>\n'
-        s += '      <LaserOffDelay>' + str(float(vp.laser_off_delay)) + '</LaserOffDelay>\n'
-        s += '      <JumpDelay>' + str(float(vp.jump_delay)) + '</JumpDelay>\n'
-        s += '      <MarkDelay>' + str(float(vp.mark_delay)) + '</MarkDelay>\n'
-        s += '      <PolygonDelay>' + str(float(vp.polygon_delay)) + '</PolygonDelay>\n'
+        s += leaf(3, 'ID', vp.profile_id) + leaf(3, 'Velocity', float(vp.velocity))
+        s += leaf(3, 'Mode', vp.mode)
+        for tag, value in (('LaserOnDelay', vp.laser_on_delay),
+                           ('LaserOffDelay', vp.laser_off_delay), ('JumpDelay', vp.jump_delay),
+                           ('MarkDelay', vp.mark_delay), ('PolygonDelay', vp.polygon_delay)):
+            s += leaf(3, tag, float(value))
         s += '    </VelocityProfile>\n'
-    s += '  </VelocityProfileList>\n'
-    s += '  <SegmentStyleList>\n'
+    s += '  </VelocityProfileList>\n  <SegmentStyleList>\n'
     for st in job.segment_styles.values():
-        s += '    <SegmentStyle>\n'
-        s += '      <ID>' + st.style_id + '</ID>\n'
-        s += '      <VelocityProfileID>' + st.velocity_profile_id + '</VelocityProfileID>\n'
-        s += '      <LaserMode>' + st.laser_mode + '</LaserMode>\n'
-        s += '      <Traveler>\n'
-        s += '        <ID>' + st.traveler_id + '</ID>\n'
-        s += '        <SyncDelay>' + str(float(st.sync_delay)) + '</SyncDelay>\n'
-        s += '        <Power>' + str(float(st.power)) + '</Power>\n'
-        s += '        <SpotSize>' + str(float(st.spot_size)) + '</SpotSize>\n'
-        s += '      </Traveler>\n'
-        s += '    </SegmentStyle>\n'
-    s += '  </SegmentStyleList>\n'
-    s += '  <TrajectoryList>\n'
-    s += '    <Trajectory>\n'
-    s += '      <TrajectoryID>0</TrajectoryID>\n'
-    s += '      <PathProcessingMode>sequential</PathProcessingMode>\n'
+        s += '    <SegmentStyle>\n' + leaf(3, 'ID', st.style_id)
+        s += leaf(3, 'VelocityProfileID', st.velocity_profile_id)
+        s += leaf(3, 'LaserMode', st.laser_mode) + '      <Traveler>\n'
+        s += leaf(4, 'ID', st.traveler_id)
+        for tag, value in (('SyncDelay', st.sync_delay), ('Power', st.power),
+                           ('SpotSize', st.spot_size)):
+            s += leaf(4, tag, float(value))
+        s += '      </Traveler>\n    </SegmentStyle>\n'
+    s += '  </SegmentStyleList>\n  <TrajectoryList>\n    <Trajectory>\n'
+    s += leaf(3, 'TrajectoryID', 0) + leaf(3, 'PathProcessingMode', 'sequential')
     for p in job.paths:
-        s += '    <Path>\n'
-        s += '      <Type>' + p.kind + '</Type>\n'
-        s += '      <Tag>' + p.tag + '</Tag>\n'
-        s += '      <NumSegments>' + str(len(p.ends)) + '</NumSegments>\n'
-        s += '      <SkyWritingMode>' + p.skywriting_mode + '</SkyWritingMode>\n'
-        s += '      <Start>\n'
-        s += '        <X>' + str(float(p.start[0])) + '</X>\n'
-        s += '        <Y>' + str(float(p.start[1])) + '</Y>\n'
+        s += '    <Path>\n' + leaf(3, 'Type', p.kind) + leaf(3, 'Tag', p.tag)
+        s += leaf(3, 'NumSegments', len(p.ends)) + leaf(3, 'SkyWritingMode', p.skywriting_mode)
+        s += '      <Start>\n' + leaf(4, 'X', float(p.start[0])) + leaf(4, 'Y', float(p.start[1]))
         s += '      </Start>\n'
         for i in range(len(p.ends)):
-            s += '      <Segment>\n'
-            s += '        <SegmentID>' + str(p.segment_ids[i]) + '</SegmentID>\n'
-            s += '        <SegStyle>' + p.styles[i] + '</SegStyle>\n'
-            s += '        <End>\n'
-            s += '          <X>' + str(float(p.ends[i, 0])) + '</X>\n'
-            s += '          <Y>' + str(float(p.ends[i, 1])) + '</Y>\n'
-            s += '        </End>\n'
-            s += '      </Segment>\n'
+            s += '      <Segment>\n' + leaf(4, 'SegmentID', p.segment_ids[i])
+            s += leaf(4, 'SegStyle', p.styles[i]) + '        <End>\n'
+            s += leaf(5, 'X', float(p.ends[i, 0])) + leaf(5, 'Y', float(p.ends[i, 1]))
+            s += '        </End>\n      </Segment>\n'
         s += '    </Path>\n'
-    s += '    </Trajectory>\n'
-    s += '  </TrajectoryList>\n'
-    s += '</Layer>\n'
+    s += '    </Trajectory>\n  </TrajectoryList>\n</Layer>\n'
     return s.encode('utf-8')
 
 

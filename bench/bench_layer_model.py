@@ -24,27 +24,22 @@ Run: ``PYTHONPATH=src/pbf_core python bench/bench_layer_model.py [--quick]``.
 """
 
 import argparse
-import json
 import time
 import tracemalloc
 
+from benchlib import emit
 import numpy as np
 
 from pbf_core.layer_model import d_l_dense, d_l_truncated, layer_gain, simulate_layer
 from pbf_core.operators import sample_sets_from_positions
 from pbf_core.thermal import ThermalModel
 
+
 MESH = (0.1, 0.1, 0.04)
 DT = 5e-4
 SPEED = 800.0
 HATCH = 0.1
 VOXEL = 0.4
-
-
-def emit(name, value, unit, baseline, ratio):
-    """Print one JSON line."""
-    print(json.dumps({'name': name, 'value': value, 'unit': unit, 'baseline': baseline,
-                      'ratio': ratio}), flush=True)
 
 
 def square(size):

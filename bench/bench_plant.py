@@ -37,19 +37,13 @@ Publishing is the node's (not measured here). Run:
 
 import argparse
 from dataclasses import replace
-import json
 import math
 import time
 
+from benchlib import emit
 import numpy as np
 
 from pbf_core import geometry, jobfile, plant, render, scanpath
-
-
-def emit(name, value, unit, baseline, ratio):
-    """Print one JSON line."""
-    print(json.dumps({'name': name, 'value': round(value, 4), 'unit': unit,
-                      'baseline': round(baseline, 4), 'ratio': round(ratio, 3)}), flush=True)
 
 
 def naive_render(cfg, power, velocity, direction, background):

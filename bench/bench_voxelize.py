@@ -24,11 +24,11 @@ Run: ``PYTHONPATH=src/pbf_core python bench/bench_voxelize.py [--frames N]``.
 """
 
 import argparse
-import json
 import math
 import tempfile
 import time
 
+from benchlib import best_of, emit
 import cv2
 
 import numpy as np
@@ -37,6 +37,7 @@ from pbf_core.grid import VoxelGrid
 from pbf_core.operators import average_operator
 from pbf_core.silc import SilcConfig, SilcController
 from pbf_core.voxelize import LayerAccumulator, save_layer_npz
+
 
 H = W = 64
 
@@ -64,22 +65,6 @@ def layer_sets(num_samples, nx, ny):
     per = (num_samples + 1) / nv
     owner = np.minimum((np.arange(num_samples + 1) / per).astype(np.int64), nv - 1)
     return [np.flatnonzero(owner == v).tolist() for v in range(nv)]
-
-
-def best_of(func, repeats=5):
-    """Return the smallest wall time [s] of ``repeats`` calls."""
-    best = math.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        func()
-        best = min(best, time.perf_counter() - t0)
-    return best
-
-
-def emit(name, value, unit, baseline, ratio):
-    """Print one JSON line."""
-    print(json.dumps({'name': name, 'value': round(value, 3), 'unit': unit,
-                      'baseline': round(baseline, 3), 'ratio': round(ratio, 2)}), flush=True)
 
 
 def bench_throughput(num, pool, feature, naive_feature, q, repeats=5):

@@ -21,19 +21,14 @@ prebuilt) and its LayerDone, then waits for the VoxelMap. Reported:
   baseline the 100 ms target.
 """
 
-import json
 import os
 from pathlib import Path
 import sys
 import tempfile
 import time
 
+from benchlib import emit, ros_peer
 import numpy as np
-
-
-def emit(name, value, unit, baseline, ratio):
-    print(json.dumps({'name': name, 'value': value, 'unit': unit, 'baseline': baseline,
-                      'ratio': ratio}), flush=True)
 
 
 def cpu_seconds(pid: int) -> float:
@@ -42,11 +37,7 @@ def cpu_seconds(pid: int) -> float:
 
 
 def main() -> None:
-    import rclpy
-    from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.serialization import serialize_message
-    from rclpy.signals import SignalHandlerOptions
 
     from pbf_core import jobfile
     from pbf_core.geometry import half_ellipsoid
@@ -66,12 +57,7 @@ def main() -> None:
                ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
     os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
     group = ProcessGroup(tmp / 'logs', env)
-    ctx = Context()
-    rclpy.init(context=ctx, domain_id=domain.domain_id,
-               signal_handler_options=SignalHandlerOptions.NO)
-    node = rclpy.create_node('bench_voxelizer', context=ctx)
-    ex = SingleThreadedExecutor(context=ctx)
-    ex.add_node(node)
+    ctx, node, ex = ros_peer(domain.domain_id, 'bench_voxelizer')
     maps = {}
     node.create_subscription(VoxelMap, '/pbf/voxel_map', lambda m: maps.update({m.layer: m}),
                              LATCHED_QOS)

@@ -116,6 +116,24 @@ def fit_roi(image: np.ndarray, width: int, height: int, offset_x: int, offset_y:
 # ---------------------------------------------------------------------------- folder
 
 
+def pace(next_time: float, rate: float, timeout: float) -> Optional[float]:
+    """Wait, at most ``timeout`` [s], for the time ``next_time`` of a replay at ``rate`` [Hz].
+
+    Returns
+    -------
+    float or None
+        The time of the frame after (never more than 0.1 s behind now, so that a replay
+        that fell behind does not rush), or None when ``timeout`` ran out first.
+    """
+    delay = next_time - time.monotonic()
+    if delay > timeout:
+        time.sleep(timeout)
+        return None
+    if delay > 0:
+        time.sleep(delay)
+    return max(next_time + 1.0 / rate, time.monotonic() - 0.1)
+
+
 def read_positions_csv(path: Path) -> Dict[str, np.ndarray]:
     """Read a per-frame CSV with a header naming ``x``, ``y``, ``power`` (any subset).
 
@@ -249,13 +267,10 @@ class FolderSource(FrameSource):
                 return None
             self.index = 0
         if self.rate > 0:
-            delay = self.next_time - time.monotonic()
-            if delay > timeout:
-                time.sleep(timeout)
+            paced = pace(self.next_time, self.rate, timeout)
+            if paced is None:
                 return None
-            if delay > 0:
-                time.sleep(delay)
-            self.next_time = max(self.next_time + 1.0 / self.rate, time.monotonic() - 0.1)
+            self.next_time = paced
         k = self.index
         self.index += 1
         try:
@@ -338,14 +353,10 @@ class OpenCvSource(FrameSource):
         if self.cap is None:
             raise SourceLost(f'{self.describe()} is not open')
         if self.video_path and self.frame_rate > 0:
-            delay = self.next_time - time.monotonic()
-            if delay > timeout:
-                time.sleep(timeout)
+            paced = pace(self.next_time, self.frame_rate, timeout)
+            if paced is None:
                 return None
-            if delay > 0:
-                time.sleep(delay)
-            self.next_time = max(self.next_time + 1.0 / self.frame_rate,
-                                 time.monotonic() - 0.1)
+            self.next_time = paced
         ok, image = self.cap.read()
         if not ok:
             if self.video_path:
@@ -416,18 +427,11 @@ class PylonSource(FrameSource):
                               'are mono8 (set pixel_format:=Mono8)')
         if trigger not in TRIGGERS:
             raise SourceError(f"trigger must be one of {', '.join(TRIGGERS)}, got {trigger!r}")
-        self.serial_number = serial_number
-        self.user_id = user_id
-        self.device_index = device_index
+        self.serial_number, self.user_id, self.device_index = serial_number, user_id, device_index
         self.roi = (width, height, offset_x, offset_y)
-        self.pixel_format = pixel_format
-        self.exposure_us = exposure_us
-        self.gain_db = gain_db
-        self.trigger = trigger
-        self.trigger_line = trigger_line
-        self.frame_rate = frame_rate
-        self.buffers = buffers
-        self.emulation_images = emulation_images
+        self.pixel_format, self.exposure_us, self.gain_db = pixel_format, exposure_us, gain_db
+        self.trigger, self.trigger_line, self.frame_rate = trigger, trigger_line, frame_rate
+        self.buffers, self.emulation_images = buffers, emulation_images
         self.camera = None
         self.info = ''
         self.settings: Dict[str, Any] = {}

@@ -51,8 +51,8 @@ from .scanpath import KIND_CONTOUR, LayerPlan, mark_runs, sample_marks
 __all__ = ['SCHEMA_VERSION', 'POWER_RESOLUTION', 'LOOKUP_MODES', 'JUMP_STYLE', 'DELAY_FIELDS',
            'DEFAULT_DELAYS', 'DELAY_HELP', 'JobFileError', 'Problem', 'VelocityProfile',
            'SegmentStyle', 'JobPath', 'JobSegments', 'ScanJob', 'JobSamples', 'build_job',
-           'render_job', 'save_job', 'write_job', 'read_job', 'job_samples', 'job_summary',
-           'atomic_write']
+           'render_job', 'save_job', 'write_job', 'read_job', 'read_job_bytes', 'job_samples',
+           'job_summary', 'atomic_write']
 
 SCHEMA_VERSION = '2020-03-23'
 POWER_RESOLUTION = 0.1
@@ -525,6 +525,35 @@ def atomic_write(path: Union[str, os.PathLike], data: bytes, chunk_size: int = 1
         finally:
             os.close(dfd)
     return hashlib.sha256(data).hexdigest()
+
+
+def read_job_bytes(path: Union[str, os.PathLike], sha256: str, require_sha: bool = True) -> bytes:
+    """Return the bytes of a job file, checked against the SHA-256 its LayerJob names.
+
+    Parameters
+    ----------
+    path : path-like
+        The job file (``LayerJob.job_path``).
+    sha256 : str
+        Hex digest the LayerJob gives (``LayerJob.sha256``).
+    require_sha : bool
+        Whether an empty ``sha256`` is a mismatch too (else it is not checked).
+
+    Raises
+    ------
+    ValueError
+        ``cannot read PATH: ...`` or ``SHA-256 of PATH is ..., the LayerJob says ...``.
+    """
+    try:
+        with open(path, 'rb') as f:
+            data = f.read()
+    except OSError as exc:
+        raise ValueError(f'cannot read {os.fspath(path)}: {exc}') from None
+    sha = hashlib.sha256(data).hexdigest()
+    if (sha256 or require_sha) and sha != sha256:
+        raise ValueError(f'SHA-256 of {os.fspath(path)} is {sha}, the LayerJob says '
+                         f'{sha256 or "(empty)"}')
+    return data
 
 
 def save_job(job: ScanJob, path: Union[str, os.PathLike]) -> str:

@@ -142,37 +142,17 @@ def _per_frame(frames: np.ndarray, threshold: int,
 
 
 def peak_intensity(frames: np.ndarray, threshold: int = DEFAULT_THRESHOLD) -> np.ndarray:
-    """Peak intensity of each frame [DN]; ``threshold`` is accepted and unused.
+    """Peak intensity of each frame [DN], float64 ``(k,)``, of a frame or stack ``frames``.
 
-    Parameters
-    ----------
-    frames : array_like
-        uint8 frame ``(h, w)`` or stack ``(k, h, w)``.
-    threshold : int, optional
-        Ignored (kept so that every feature has the same signature).
-
-    Returns
-    -------
-    numpy.ndarray
-        float64 peak values, shape ``(k,)``.
+    ``threshold`` is accepted and unused, so that every feature has the same signature.
     """
     return _per_frame(frames, threshold, lambda flat: flat.max(axis=1).astype(np.float64))
 
 
 def mean_intensity(frames: np.ndarray, threshold: int = DEFAULT_THRESHOLD) -> np.ndarray:
-    """Mean intensity of each frame [DN]; ``threshold`` is accepted and unused.
+    """Mean intensity of each frame [DN], float64 ``(k,)``, of a frame or stack ``frames``.
 
-    Parameters
-    ----------
-    frames : array_like
-        uint8 frame ``(h, w)`` or stack ``(k, h, w)``.
-    threshold : int, optional
-        Ignored (kept so that every feature has the same signature).
-
-    Returns
-    -------
-    numpy.ndarray
-        float64 mean values, shape ``(k,)``.
+    ``threshold`` is accepted and unused, so that every feature has the same signature.
     """
     return _per_frame(frames, threshold, lambda flat: flat.mean(axis=1, dtype=np.float64))
 

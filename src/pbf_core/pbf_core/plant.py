@@ -1192,7 +1192,7 @@ def recoat(state: PlantState, result: LayerResult,
     result : LayerResult
         The layer just run.
     config : PlantConfig, optional
-        Plant settings.
+        Plant settings of the build (default ``PlantConfig()``).
 
     Returns
     -------

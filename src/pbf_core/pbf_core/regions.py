@@ -98,17 +98,8 @@ def _reshape_like(out: np.ndarray, mask: np.ndarray) -> np.ndarray:
 def edge_distance(mask: np.ndarray, shape: Optional[Tuple[int, int]] = None) -> np.ndarray:
     """4-neighbour step distance of each part voxel to the part's edge.
 
-    Parameters
-    ----------
-    mask : array_like of bool
-        Part mask ``(ny, nx)``, or row-major 1-D with ``shape``.
-    shape : tuple of int, optional
-        ``(ny, nx)`` for a 1-D mask.
-
-    Returns
-    -------
-    numpy.ndarray
-        int64 distances, 0 on edge voxels, -1 outside the part; same shape as ``mask``.
+    ``mask`` and ``shape`` are those of :func:`as_mask_2d`. Returns int64 distances, 0 on
+    edge voxels and -1 outside the part, in the shape of ``mask``.
     """
     m = as_mask_2d(mask, shape)
     padded = np.pad(m, 1, constant_values=False)
@@ -123,17 +114,8 @@ def edge_distance(mask: np.ndarray, shape: Optional[Tuple[int, int]] = None) -> 
 def edge_mask(mask: np.ndarray, shape: Optional[Tuple[int, int]] = None) -> np.ndarray:
     """Part voxels with a 4-neighbour outside the part (or beyond the grid).
 
-    Parameters
-    ----------
-    mask : array_like of bool
-        Part mask ``(ny, nx)``, or row-major 1-D with ``shape``.
-    shape : tuple of int, optional
-        ``(ny, nx)`` for a 1-D mask.
-
-    Returns
-    -------
-    numpy.ndarray
-        bool, same shape as ``mask``.
+    ``mask`` and ``shape`` are those of :func:`as_mask_2d`; the result is bool, in the shape
+    of ``mask``.
     """
     m = as_mask_2d(mask, shape)
     cross = ndimage.generate_binary_structure(2, 1)
@@ -145,19 +127,8 @@ def interior_mask(mask: np.ndarray, depth: int = DEFAULT_DEPTH,
                   shape: Optional[Tuple[int, int]] = None) -> np.ndarray:
     """Part voxels at least ``depth`` voxels (4-neighbour steps) from the edge.
 
-    Parameters
-    ----------
-    mask : array_like of bool
-        Part mask ``(ny, nx)``, or row-major 1-D with ``shape``.
-    depth : int, optional
-        Minimum edge distance, >= 0 (0 gives the whole part), default 3.
-    shape : tuple of int, optional
-        ``(ny, nx)`` for a 1-D mask.
-
-    Returns
-    -------
-    numpy.ndarray
-        bool, same shape as ``mask``.
+    ``depth`` is the least edge distance, >= 0 (0 gives the whole part); ``mask`` and
+    ``shape`` are those of :func:`as_mask_2d`; the result is bool, in the shape of ``mask``.
     """
     if isinstance(depth, bool) or not isinstance(depth, (int, np.integer)) or depth < 0:
         raise ValueError(f'depth must be an integer >= 0, got {depth!r}')
@@ -222,10 +193,9 @@ def short_track_mask(part: np.ndarray, angle_deg: float,
 
     Parameters
     ----------
-    part : numpy.ndarray
-        bool part mask ``(ny, nx)``.
-    angle_deg : float
-        Hatch direction [deg from +x].
+    part, angle_deg
+        bool part mask ``(ny, nx)`` and hatch direction [deg from +x], as for
+        :func:`track_lengths`.
     fraction : float, optional
         Fraction of the longest chord, default 1/3.
 

@@ -68,6 +68,16 @@ except ImportError:                     # pragma: no cover - other scipy layouts
     _csr_matvec = None
     _dia_matvec = None
 
+
+def _matvec_into(a: sp.csr_matrix, x: np.ndarray, y: np.ndarray) -> None:
+    """Set ``y = a @ x`` for a CSR matrix ``a``, in place (scipy's kernel when available)."""
+    if _csr_matvec is not None:
+        y.fill(0.0)
+        _csr_matvec(a.shape[0], a.shape[1], a.indptr, a.indices, a.data, x, y)
+    else:
+        y[:] = a @ x
+
+
 __all__ = [
     'BOTTOM_CONDITIONS',
     'MASK_KINDS',
@@ -640,11 +650,7 @@ class ThermalModel:
             work = np.empty((2, n))
         for s in range(self.substeps):
             y = work[s % 2]
-            if _csr_matvec is not None:
-                y.fill(0.0)
-                _csr_matvec(n, n, a.indptr, a.indices, a.data, x, y)
-            else:
-                y[:] = a @ x
+            _matvec_into(a, x, y)
             if src is not None:
                 y[at] += src
             x = y
@@ -677,11 +683,7 @@ class ThermalModel:
             work = np.empty((2, m))
         for s in range(n):
             y = work[s % 2]
-            if _csr_matvec is not None:
-                y.fill(0.0)
-                _csr_matvec(m, m, a.indptr, a.indices, a.data, x, y)
-            else:
-                y[:] = a @ x
+            _matvec_into(a, x, y)
             x = y
         return x
 

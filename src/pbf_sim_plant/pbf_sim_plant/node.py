@@ -11,7 +11,6 @@ line and skipped; the node keeps serving the next job.
 """
 
 from dataclasses import dataclass, replace
-import hashlib
 from pathlib import Path
 import time
 from typing import Any, Mapping, Optional, Tuple
@@ -195,14 +194,9 @@ class SimPlant(Node):
             return None
         path = Path(msg.job_path)
         try:
-            data = path.read_bytes()
-        except OSError as exc:
-            log.error(f'job for layer {msg.layer} refused: cannot read {path}: {exc}')
-            return None
-        sha = hashlib.sha256(data).hexdigest()
-        if sha != msg.sha256:
-            log.error(f'job for layer {msg.layer} refused: SHA-256 of {path} is {sha}, the '
-                      f'LayerJob says {msg.sha256 or "(empty)"}')
+            data = jobfile.read_job_bytes(path, msg.sha256)
+        except ValueError as exc:
+            log.error(f'job for layer {msg.layer} refused: {exc}')
             return None
         try:
             job = jobfile.read_job(data, strict=True,

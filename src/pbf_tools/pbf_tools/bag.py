@@ -361,10 +361,10 @@ def record(
         When the bag cannot be created or written.
     """
     import rclpy
-    from rclpy.context import Context
     from rclpy.executors import ExternalShutdownException
     from rclpy.executors import SingleThreadedExecutor
-    from rclpy.signals import SignalHandlerOptions
+
+    from .contexts import private_context
 
     from pbf_tools.ros2cli.common import CliError, get_message_class, hidden
 
@@ -380,9 +380,7 @@ def record(
     received = [0]
     try:
         if own_context:
-            context = Context()
-            rclpy.init(context=context, domain_id=domain_id,
-                       signal_handler_options=SignalHandlerOptions.NO)
+            context = private_context(domain_id)
         node = rclpy.create_node(node_name, context=context, enable_rosout=False,
                                  start_parameter_services=False)
         # Not the EventsExecutor: the recorder adds subscriptions while it spins, and a
@@ -504,12 +502,7 @@ def _one_line(exc: BaseException) -> str:
 
 
 def check_bag(bag_dir: str) -> None:
-    """Read a whole bag once, raising :class:`BagError` when it is truncated or corrupt.
-
-    Parameters
-    ----------
-    bag_dir : str
-        Bag directory.
+    """Read the whole bag in ``bag_dir`` once, to find a truncated or corrupt one.
 
     Raises
     ------
@@ -622,12 +615,7 @@ class BagInfo:
 
 
 def bag_info(bag_dir: str) -> BagInfo:
-    """Summarise a bag from its metadata.
-
-    Parameters
-    ----------
-    bag_dir : str
-        Bag directory.
+    """Summarise the bag in ``bag_dir`` from its metadata.
 
     Returns
     -------
@@ -789,11 +777,11 @@ def play(
         On a negative rate.
     """
     import rclpy
-    from rclpy.context import Context
     from rclpy.duration import Duration
     from rclpy.executors import ExternalShutdownException
     from rclpy.qos import ReliabilityPolicy
-    from rclpy.signals import SignalHandlerOptions
+
+    from .contexts import private_context
 
     from pbf_tools.ros2cli.common import CliError, get_message_class
 
@@ -818,9 +806,7 @@ def play(
             except CliError as exc:
                 raise BagError(f"cannot play '{c.topic}': {exc}") from None
         if own_context:
-            context = Context()
-            rclpy.init(context=context, domain_id=domain_id,
-                       signal_handler_options=SignalHandlerOptions.NO)
+            context = private_context(domain_id)
         node = rclpy.create_node(node_name, context=context, enable_rosout=False,
                                  start_parameter_services=False)
         pubs = {topic: node.create_publisher(cls, topic, profile)

@@ -172,15 +172,12 @@ class Monitor:
     def __init__(self, domain_id: int, layers_dir: Path) -> None:
         import rclpy
         from pbf_interfaces.msg import LayerDone, PowerTable, VoxelMap
-        from rclpy.context import Context
         from rclpy.executors import SingleThreadedExecutor
-        from rclpy.signals import SignalHandlerOptions
 
+        from .contexts import private_context
         from .qos import LATCHED_SUB_QOS
         self.rclpy = rclpy
-        self.context = Context()
-        rclpy.init(context=self.context, domain_id=domain_id,
-                   signal_handler_options=SignalHandlerOptions.NO)
+        self.context = private_context(domain_id)
         self.node = rclpy.create_node('pbf_demo_monitor', context=self.context)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
@@ -490,14 +487,12 @@ def logged_errors(log_dir: Path, per_log: int = 3) -> str:
 def progress_line(msg, num_layers: int, elapsed: float, reference: Optional[float],
                   hatch_angle: Optional[float] = None, corner: Optional[float] = None,
                   far: Optional[float] = None) -> str:
-    """Return the progress line of a layer's VoxelMap ``msg``.
+    """Return the progress line of a layer's VoxelMap ``msg``, one of ``num_layers``.
 
     Parameters
     ----------
-    msg : pbf_interfaces.msg.VoxelMap
-        The layer's map.
-    num_layers : int
-        Layers of the run.
+    msg, num_layers : pbf_interfaces.msg.VoxelMap, int
+        The layer's map; the layers of the run.
     elapsed : float
         Time since the start [s] (the estimate assumes the same time per layer).
     reference : float or None

@@ -108,13 +108,8 @@ def _convert(
     return message_to_ordereddict(value, **kw)
 
 
-def message_to_ordereddict(
-    msg: Any,
-    *,
-    truncate_length: Optional[int] = None,
-    no_arr: bool = False,
-    no_str: bool = False,
-) -> OrderedDict:
+def message_to_ordereddict(msg: Any, *, truncate_length: Optional[int] = None,
+                           no_arr: bool = False, no_str: bool = False) -> OrderedDict:
     """Convert a ROS message to an OrderedDict in .msg field order.
 
     Parameters
@@ -142,24 +137,14 @@ def message_to_ordereddict(
     return result
 
 
-def message_to_yaml(
-    msg: Any,
-    *,
-    truncate_length: Optional[int] = None,
-    no_arr: bool = False,
-    no_str: bool = False,
-    flow_style: bool = False,
-) -> str:
+def message_to_yaml(msg: Any, *, truncate_length: Optional[int] = None, no_arr: bool = False,
+                    no_str: bool = False, flow_style: bool = False) -> str:
     """Convert a ROS message to the YAML text ``ros2 topic echo`` prints.
 
     Parameters
     ----------
-    msg : ROS message
-        Any rosidl-generated Python message.
-    truncate_length : int, optional
-        See :func:`message_to_ordereddict`.
-    no_arr, no_str : bool
-        See :func:`message_to_ordereddict`.
+    msg, truncate_length, no_arr, no_str
+        As for :func:`message_to_ordereddict`.
     flow_style : bool
         Flow style instead of block style.
 
@@ -175,23 +160,14 @@ def message_to_yaml(
         default_flow_style=flow_style, sort_keys=False)
 
 
-def message_to_csv(
-    msg: Any,
-    *,
-    truncate_length: Optional[int] = None,
-    no_arr: bool = False,
-    no_str: bool = False,
-) -> str:
+def message_to_csv(msg: Any, *, truncate_length: Optional[int] = None, no_arr: bool = False,
+                   no_str: bool = False) -> str:
     """Convert a ROS message to one line of comma-separated values (``echo --csv``).
 
     Parameters
     ----------
-    msg : ROS message
-        Any rosidl-generated Python message.
-    truncate_length : int, optional
-        See :func:`message_to_ordereddict`.
-    no_arr, no_str : bool
-        See :func:`message_to_ordereddict`.
+    msg, truncate_length, no_arr, no_str
+        As for :func:`message_to_ordereddict`.
 
     Returns
     -------

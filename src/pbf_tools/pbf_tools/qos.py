@@ -94,33 +94,25 @@ def publish_acked(publisher, msg, logger=None, timeout: float = ACK_TIMEOUT,
 
 #: Subscriptions to the latched per-layer topics: a few samples deep, so that two layers
 #: arriving back to back (a bag replay) are both delivered.
-LATCHED_SUB_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST,
-    depth=10,
-    reliability=ReliabilityPolicy.RELIABLE,
-    durability=DurabilityPolicy.TRANSIENT_LOCAL)
+LATCHED_SUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                             reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 #: ``ros2 topic echo`` / ``hz`` base profile (ros2cli's ``sensor_data`` default, depth 5);
 #: reliability and durability are then adapted to the publishers found.
-ECHO_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST,
-    depth=5,
-    reliability=ReliabilityPolicy.BEST_EFFORT,
-    durability=DurabilityPolicy.VOLATILE)
+ECHO_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5,
+                      reliability=ReliabilityPolicy.BEST_EFFORT,
+                      durability=DurabilityPolicy.VOLATILE)
 
 #: ``ros2 bag record`` base profile: KEEP_ALL so a lagging recorder loses nothing;
 #: reliability and durability are adapted to the publishers found.
-RECORD_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_ALL,
-    reliability=ReliabilityPolicy.RELIABLE,
-    durability=DurabilityPolicy.VOLATILE)
+RECORD_QOS = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE,
+                        durability=DurabilityPolicy.VOLATILE)
 
 #: ``ros2 bag play`` fallback when a bag stores no offered QoS for a topic.
-PLAY_DEFAULT_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST,
-    depth=10,
-    reliability=ReliabilityPolicy.RELIABLE,
-    durability=DurabilityPolicy.VOLATILE)
+PLAY_DEFAULT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                              reliability=ReliabilityPolicy.RELIABLE,
+                              durability=DurabilityPolicy.VOLATILE)
 
 RELIABILITY_CHOICES = ('reliable', 'best_effort', 'system_default')
 DURABILITY_CHOICES = ('transient_local', 'volatile', 'system_default')

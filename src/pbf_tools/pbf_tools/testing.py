@@ -22,12 +22,11 @@ import time
 from typing import Any, Callable, Iterator, List, Optional, Tuple
 
 import rclpy
-from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.signals import SignalHandlerOptions
 
+from .contexts import private_context
 from .procs import allocate_domain, DomainLock
 from .ros2cli.testing import ros2_cmd, ros2_env
 
@@ -169,9 +168,7 @@ class RosHarness:
         self.domain_id = domain_id
         self.spin_timeout = spin_timeout
         self.spin_period = spin_period
-        self.context = Context()
-        rclpy.init(context=self.context, domain_id=domain_id,
-                   signal_handler_options=SignalHandlerOptions.NO)
+        self.context = private_context(domain_id)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.nodes: List[Node] = []
         self.peer = self.add(rclpy.create_node(peer_name, context=self.context))

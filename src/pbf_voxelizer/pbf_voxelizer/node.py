@@ -17,7 +17,6 @@ Frames that arrive before their job (a replay, a race between topics) are held, 
 ``max_pending`` frames; frames of a layer already published are counted as late and dropped.
 """
 
-import hashlib
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional
 
@@ -87,14 +86,9 @@ class Voxelizer(Node):
         log = self.get_logger()
         path = Path(msg.job_path)
         try:
-            data = path.read_bytes()
-        except OSError as exc:
-            log.error(f'job of layer {msg.layer} unreadable: {exc}')
-            return None
-        sha = hashlib.sha256(data).hexdigest()
-        if msg.sha256 and sha != msg.sha256:
-            log.error(f'job of layer {msg.layer}: SHA-256 of {path} is {sha}, the LayerJob '
-                      f'says {msg.sha256}; layer not voxelised')
+            data = jobfile.read_job_bytes(path, msg.sha256, require_sha=False)
+        except ValueError as exc:
+            log.error(f'job of layer {msg.layer} not voxelised: {exc}')
             return None
         try:
             job = jobfile.read_job(data, strict=False, power_range=None)

@@ -28,12 +28,7 @@ def ament_prefixes() -> List[str]:
 
 
 def package_prefix(package: str) -> str:
-    """Find the install prefix of an ament package.
-
-    Parameters
-    ----------
-    package : str
-        Package name.
+    """Find the install prefix of the ament package named ``package``.
 
     Returns
     -------
@@ -172,11 +167,10 @@ def cli_node(name: str, *, args: Optional[List[str]] = None) -> Iterator[Any]:
         The node; destroyed and its context shut down on exit.
     """
     import rclpy
-    from rclpy.context import Context
-    from rclpy.signals import SignalHandlerOptions
 
-    context = Context()
-    rclpy.init(args=args, context=context, signal_handler_options=SignalHandlerOptions.NO)
+    from ..contexts import private_context
+
+    context = private_context(args=args)
     node = None
     try:
         node = rclpy.create_node(

@@ -12,7 +12,7 @@ import argparse
 import math
 import sys
 import time
-from typing import Any, Dict, List, Optional
+from typing import Any, Callable, Dict, List, Optional
 
 TYPES = ('VoxelGrid', 'MeltPoolFrame', 'LayerJob', 'LayerDone', 'VoxelMap', 'PowerTable')
 NAN = float('nan')
@@ -101,21 +101,38 @@ def _parse(argv: Optional[List[str]], description: str) -> argparse.Namespace:
     return p.parse_args(remove_ros_args(argv if argv is not None else sys.argv)[1:])
 
 
-def talker_main(argv: Optional[List[str]] = None) -> int:
-    """Publish every sample once a subscriber is matched on every topic, then exit."""
+def _run_peer(argv: Optional[List[str]], node_name: str, body: Callable[[Any, Any], int]) -> int:
+    """Run ``body(node, context)`` on a node of its own context; return its exit code.
+
+    130 on Ctrl-C or an external shutdown; the node and the context are closed in any case.
+    """
     import rclpy
     from rclpy.context import Context
-    from rclpy.duration import Duration
     from rclpy.executors import ExternalShutdownException
 
-    from pbf_tools import qos
-
-    args = _parse(argv, 'Publish one sample of every pbf_interfaces message type.')
     context = Context()
     rclpy.init(args=argv if argv is not None else sys.argv, context=context)
     node = None
     try:
-        node = rclpy.create_node('pbf_msg_talker', context=context)
+        node = rclpy.create_node(node_name, context=context)
+        return body(node, context)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        return 130
+    finally:
+        if node is not None:
+            node.destroy_node()
+        context.try_shutdown()
+
+
+def talker_main(argv: Optional[List[str]] = None) -> int:
+    """Publish every sample once a subscriber is matched on every topic, then exit."""
+    from rclpy.duration import Duration
+
+    from pbf_tools import qos
+
+    args = _parse(argv, 'Publish one sample of every pbf_interfaces message type.')
+
+    def talk(node, context) -> int:
         samples = sample_messages()
         pubs = {name: node.create_publisher(type(msg), topic_for(name), qos.LATCHED_QOS)
                 for name, msg in samples.items()}
@@ -131,30 +148,21 @@ def talker_main(argv: Optional[List[str]] = None) -> int:
             p.wait_for_all_acked(Duration(seconds=args.timeout))
         print(f'published {len(samples)} messages', flush=True)
         return 0
-    except (KeyboardInterrupt, ExternalShutdownException):
-        return 130
-    finally:
-        if node is not None:
-            node.destroy_node()
-        context.try_shutdown()
+
+    return _run_peer(argv, 'pbf_msg_talker', talk)
 
 
 def listener_main(argv: Optional[List[str]] = None) -> int:
     """Receive every sample, print it as YAML and check it; exit 0 when all match."""
-    import rclpy
-    from rclpy.context import Context
-    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.executors import SingleThreadedExecutor
 
     from pbf_tools import qos
     from pbf_tools.msgyaml import message_to_yaml
 
     args = _parse(argv, 'Receive and check one sample of every pbf_interfaces type.')
-    context = Context()
-    rclpy.init(args=argv if argv is not None else sys.argv, context=context)
-    node = None
-    received: Dict[str, Any] = {}
-    try:
-        node = rclpy.create_node('pbf_msg_listener', context=context)
+
+    def listen(node, context) -> int:
+        received: Dict[str, Any] = {}
         samples = sample_messages()
         for name, msg in samples.items():
             node.create_subscription(
@@ -179,9 +187,5 @@ def listener_main(argv: Optional[List[str]] = None) -> int:
             sys.stderr.write('pbf_msg_listener: ' + '; '.join(bad) + '\n')
             return 1
         return 0
-    except (KeyboardInterrupt, ExternalShutdownException):
-        return 130
-    finally:
-        if node is not None:
-            node.destroy_node()
-        context.try_shutdown()
+
+    return _run_peer(argv, 'pbf_msg_listener', listen)

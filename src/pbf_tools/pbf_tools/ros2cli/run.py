@@ -59,12 +59,7 @@ def find_executable(package: str, executable: str) -> str:
 
 
 def list_executables(package: str) -> List[str]:
-    """Return the executables a package installs under ``lib/PKG``.
-
-    Parameters
-    ----------
-    package : str
-        Package name.
+    """Return the executables the package named ``package`` installs under ``lib/PKG``.
 
     Returns
     -------

@@ -74,11 +74,11 @@ def add_parser(commands: Any) -> None:
                    help='Print collections in the block style (not available with csv format)')
     p.add_argument('--raw', action='store_true',
                    help='Echo the raw binary representation')
+    spin_time_arg(p, DEFAULT_TYPE_WAIT)
     p.add_argument('--once', action='store_true',
                    help='Print the first message received and then exit')
     p.add_argument('--timeout', type=float, default=None,
                    help='(pbf addition) fail when no message arrives within TIMEOUT seconds')
-    spin_time_arg(p, DEFAULT_TYPE_WAIT)
     p.set_defaults(func=echo_main)
 
     p = verbs.add_parser('hz', help='Print the average publishing rate to screen')
