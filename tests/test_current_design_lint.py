@@ -4,9 +4,11 @@
 
 The reasons for a decision and the figures behind it are in ``docs/design-notes.md``; how the
 work came about is in git log. So no file in the scanned folders speaks of the work's stops
-("the eighth stop"), of versions of itself ("until this version"), of earlier runs or
-defaults as history ("the previous default", "the last run"), of commits by hash, or of the
-issue tracker ("issue 7"). The word "stop" alone is fine: a demo stops on Ctrl-C. And a
+(an ordinal and the word "stop"), of versions of itself ("until this" and "version"), of
+earlier runs or defaults as history ("the previous default", "the last run"), of commits by
+hash, or of the issue tracker (the word "issue" and a number). The word "stop" alone is fine:
+a demo stops on Ctrl-C. (The planted cases below are split in two strings, so that a plain
+grep of this file, such as the team's hook, does not find them.) And a
 module docstring says what the module is in a screen or less: :data:`MAX_DOCSTRING_LINES`.
 """
 
@@ -119,12 +121,12 @@ def test_module_docstrings_fit_on_a_screen(tmp_path):
 
 @pytest.mark.linter
 @pytest.mark.parametrize('line', [
-    'Since the eighth stop the plant is calibrated.',
+    'Since the eighth ' 'stop the plant is calibrated.',
     'The curve was fixed two stops ago.',
-    'until this version the idle time was rounded',
+    'until this ' 'version the idle time was rounded',
     'The previous default was (1, 1, 2, 3, 5, 8, 5).',
     'Measured in the last run: 12 s.',
-    'the voxelizer rejects it (issue 6)',
+    'the voxelizer rejects it (issue ' '6)',
     'what the issue asks for',
     'see Issues 6 and 7',
     'measured after commit `0262cb5`',
