@@ -16,14 +16,20 @@ whatever the camera does; a stop ends the armed layer without its LayerDone and 
 many of its frames were sent. The framing rules are
 :class:`pbf_camera.framing.Framer`. A source that cannot be opened as configured (wrong
 serial number, unsupported pixel format, unreadable folder) is a one-line start-up error.
+
+Every n-th frame of a layer (``image_rate`` a second of the job's sample rate) also goes out
+on ``/pbf/melt_pool/image_raw`` with its ``camera_info``, as the sim plant does. The camera's
+connection and frame counts are on ``/diagnostics``; a lost camera is reported (ERROR) at
+once, with what to check.
 """
 
 import time
 from typing import Optional
 
 from pbf_interfaces.msg import LayerDone, LayerJob, MeltPoolFrame
-from pbf_tools import qos
+from pbf_tools import diagnostics, qos
 from pbf_tools.conversions import frame_msg
+from pbf_tools.frameimages import FrameImages, IMAGE_RATE_PARAM
 from pbf_tools.noderun import run_node
 from pbf_tools.params import declare, Param
 from pbf_tools.worker import Worker
@@ -94,6 +100,8 @@ PARAMS = (
     Param('reconnect_max', 10.0, 'longest wait between reconnection attempts [s]', 0.01,
           3600.0, read_only=True),
     Param('frame_id', 'melt_pool_camera', 'frame_id of the published frames', read_only=True),
+    IMAGE_RATE_PARAM,
+    diagnostics.PERIOD_PARAM,
 )
 
 
@@ -136,6 +144,12 @@ class CameraNode(Node):
     def _setup(self, v: dict) -> None:
         self.frame_pub = self.create_publisher(MeltPoolFrame, 'pbf/melt_pool', qos.STREAM_QOS)
         self.done_pub = self.create_publisher(LayerDone, 'pbf/layer_done', qos.LATCHED_QOS)
+        self.images = FrameImages(self, v['image_rate'])
+        self.stats = {'frames': 0, 'layers': 0, 'lost_reason': ''}
+        self.diagnostics = diagnostics.Updater(self, self.source.describe(),
+                                               v['diagnostic_period'])
+        self.diagnostics.add('connection', self._connection_status)
+        self.diagnostics.add('frames', self._frames_status)
         self.framer = Framer(v['frame_timeout'], v['start_timeout'])
         self.worker = Worker(self, 'camera_capture')
         self.capture = Capture(self.source, self.framer, self.publish_frame, self.publish_done,
@@ -155,8 +169,47 @@ class CameraNode(Node):
                 with self.capture.lock:
                     setattr(self.framer, change.name, float(change.value))
 
+    def _connection_status(self, stat: diagnostics.Status) -> None:
+        capture = self.capture
+        v = self.values
+        if capture.connected:
+            stat.summary(diagnostics.OK, f'connected to {self.source.describe()}')
+        else:
+            stat.summary(diagnostics.ERROR, f"camera lost ({self.stats['lost_reason']}); "
+                         'reconnecting every '
+                         f"{v['reconnect_initial']:g}..{v['reconnect_max']:g} s: check its cable "
+                         'and power, and that no other program holds it')
+        stat.add('connected', capture.connected)
+        stat.add('losses', capture.losses)
+        stat.add('reconnections', capture.reconnects)
+
+    def _frames_status(self, stat: diagnostics.Status) -> None:
+        framer = self.framer
+        latency = self.capture.latency()
+        layer = framer.armed_layer
+        stat.summary(diagnostics.OK, f"{self.stats['frames']} frames published"
+                     + ('' if layer is None else f', armed for layer {layer}'))
+        if framer.camera_dropped:
+            stat.merge_summary(diagnostics.WARN, f'{framer.camera_dropped} frames lost by the '
+                               'camera (raise buffers, check the link bandwidth)')
+        stat.add('current layer', '-' if layer is None else layer)
+        stat.add('layers closed', self.stats['layers'])
+        stat.add('frames published', self.stats['frames'])
+        stat.add('images published', self.images.sent)
+        stat.add('frames lost by the camera', framer.camera_dropped)
+        stat.add('frames dropped (not armed)', framer.unarmed_dropped)
+        stat.add('capture-to-publish latency, mean [ms]', 1e3 * latency['mean'])
+        stat.add('capture-to-publish latency, max [ms]', 1e3 * latency['max'])
+
     def log(self, level: str, text: str, throttle: bool) -> None:
-        """Log from the capture thread (throttled for per-frame messages)."""
+        """Log from the capture loop; a lost camera is on /diagnostics at once too."""
+        self._log(level, text, throttle)
+        if level == 'error' and text.startswith('camera lost'):
+            self.stats['lost_reason'] = text[len('camera lost: '):].split('; reconnecting')[0]
+            self.diagnostics.force_update()
+
+    def _log(self, level: str, text: str, throttle: bool) -> None:
+        """Log from the capture loop (throttled for per-frame messages)."""
         # One call site per severity and throttling: rclpy keys a logging call's settings by
         # its call site and refuses a severity change there.
         logger = self.get_logger()
@@ -171,6 +224,7 @@ class CameraNode(Node):
 
     def on_job(self, msg: LayerJob) -> None:
         """Arm for a job's layer."""
+        self.images.start_layer(msg.sample_rate or self.values['frame_rate'])
         result = self.capture.arm(int(msg.layer), int(msg.num_samples), msg.sha256)
         if result.armed:
             self.get_logger().info(f'layer {msg.layer}: armed for {msg.num_samples} frames')
@@ -182,9 +236,11 @@ class CameraNode(Node):
         clock = self.get_clock()
         age_ns = int(1e9 * (time.monotonic() - frame.capture_time))
         stamp = Time(nanoseconds=clock.now().nanoseconds - age_ns).to_msg()
-        self.frame_pub.publish(frame_msg(layer, sample, frame.image, frame.x, frame.y,
-                                         frame.power, stamp=stamp,
-                                         frame_id=self.values['frame_id']))
+        msg = frame_msg(layer, sample, frame.image, frame.x, frame.y, frame.power, stamp=stamp,
+                        frame_id=self.values['frame_id'])
+        self.frame_pub.publish(msg)
+        self.stats['frames'] += 1
+        self.images.offer(msg)
 
     def publish_done(self, closed: LayerClosed) -> None:
         """Publish a layer's LayerDone."""
@@ -194,6 +250,8 @@ class CameraNode(Node):
         stop = self.worker.stop_event
         qos.publish_acked(self.frame_pub, None, self.get_logger(), stop=stop)
         qos.publish_acked(self.done_pub, done, self.get_logger(), stop=stop)
+        self.stats['layers'] += 1
+        self.diagnostics.force_update()
 
     def stop_work(self) -> Optional[str]:
         """Stop the capture loop at its next safe point; return the armed layer's account."""

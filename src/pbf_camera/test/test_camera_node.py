@@ -159,3 +159,36 @@ def test_startup_errors(ros, params, message):
 def _params(values):
     from rclpy.parameter import Parameter
     return [Parameter(k, value=v) for k, v in values.items()]
+
+
+def test_lost_camera_is_an_error_on_diagnostics_within_2_s(ros):
+    import time
+
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+    from pbf_tools import qos
+    got = []
+    ros.peer.create_subscription(DiagnosticArray, '/diagnostics', got.append,
+                                 qos.DIAGNOSTICS_QOS)
+
+    def connection():
+        named = [s for arr in got for s in arr.status if s.name == 'camera: connection']
+        return named[-1] if named else None
+
+    # a slow reconnection, so that the camera stays lost for a while
+    camera = pylon_camera(ros, serial_number='0815-0000', reconnect_initial=5.0,
+                          reconnect_max=5.0)
+    ros.wait_matched(camera, frame_subscribers=1)
+    assert ros.spin_until(lambda: connection() is not None, 5.0)
+    assert connection().level == DiagnosticStatus.OK
+    assert connection().hardware_id == camera.source.describe()
+    with camera.capture.lock:
+        try:
+            camera.source.camera.FirePnPCallback.Execute()   # the emulated device is removed
+        except Exception:  # noqa: B902 - pylon reports the removal it just made
+            pass
+    lost = time.monotonic()
+    assert ros.spin_until(lambda: connection().level == DiagnosticStatus.ERROR, 2.0)
+    assert time.monotonic() - lost < 2.0
+    message = connection().message
+    assert message.startswith('camera lost') and 'check its cable and power' in message
+    assert {kv.key: kv.value for kv in connection().values}['losses'] == '1'

@@ -597,6 +597,27 @@ class LayerAccumulator:
         self._flush()
         self._finished = True
         y_t = self._y_t.copy()
+        y_s, counts, planned = self._map(y_t)
+        return LayerResult(
+            layer=self.layer, feature=self.feature, unit=self.unit, y_t=y_t,
+            y_s=np.asarray(y_s, dtype=np.float64), counts=counts.astype(np.uint32),
+            planned=planned, samples_received=self._received,
+            samples_expected=self.num_samples, rejects=self.rejects,
+            off_grid=self._off_grid, grid=self.grid, registration=self.registration,
+            threshold=self.threshold)
+
+    def snapshot(self) -> Tuple[np.ndarray, np.ndarray]:
+        """Return ``(y_s, counts)`` of the frames received so far, the layer left open.
+
+        The map :meth:`finish` would give if no further frame came: a voxel's mean over its
+        received samples, NaN where it has none yet. For a live view of a layer filling in.
+        """
+        self._flush()
+        y_s, counts, _ = self._map(self._y_t)
+        return np.asarray(y_s, dtype=np.float64), counts.astype(np.uint32)
+
+    def _map(self, y_t: np.ndarray):
+        """Return ``(y_s, counts, planned)`` of the received samples of ``y_t``."""
         received = np.frombuffer(bytes(self._seen), dtype=np.uint8).astype(bool)
         if self.registration == 'sample':
             y_s, counts = _average_received(self._q, self._pattern, self._planned, y_t,
@@ -610,13 +631,7 @@ class LayerAccumulator:
             with np.errstate(invalid='ignore', divide='ignore'):
                 y_s = np.where(counts > 0, sums / np.maximum(counts, 1), np.nan)
             planned = None
-        return LayerResult(
-            layer=self.layer, feature=self.feature, unit=self.unit, y_t=y_t,
-            y_s=np.asarray(y_s, dtype=np.float64), counts=counts.astype(np.uint32),
-            planned=planned, samples_received=self._received,
-            samples_expected=self.num_samples, rejects=self.rejects,
-            off_grid=self._off_grid, grid=self.grid, registration=self.registration,
-            threshold=self.threshold)
+        return y_s, counts, planned
 
 
 def job_accumulator(job, layer: int, grid: VoxelGrid, sample_rate: float,

@@ -25,7 +25,7 @@ from pbf_core.grid import VoxelGrid
 from pbf_core.scanpath import part_grid, plan_layer, ScanParams
 from pbf_core.silc import grids_match, safe_table
 from pbf_interfaces.msg import LayerDone, LayerJob, PowerTable
-from pbf_tools import qos
+from pbf_tools import diagnostics, qos
 from pbf_tools.conversions import float32_field, grid_from_msg, grid_to_msg
 from pbf_tools.noderun import run_node
 from pbf_tools.params import declare, Param
@@ -71,6 +71,7 @@ PARAMS = (
     Param('table_timeout', 30.0, 'seconds after a LayerDone to wait for the next table before '
           'writing the job with the last good powers (0 = wait forever)', 0.0, 86400.0),
     Param('job_dir', 'jobs', 'folder of the written job files', read_only=True),
+    diagnostics.PERIOD_PARAM,
 )
 
 
@@ -122,6 +123,10 @@ class ScannerBridge(Node):
         self.create_subscription(PowerTable, 'pbf/power_table', self.on_table,
                                  qos.LATCHED_SUB_QOS)
         self.create_subscription(LayerDone, 'pbf/layer_done', self.on_done, qos.LATCHED_SUB_QOS)
+        self.stats = {'jobs': 0, 'tables': 0, 'tables_refused': 0, 'last_good_jobs': 0,
+                      'powers_replaced': 0, 'changes_limited': 0, 'last_why': ''}
+        self.diagnostics = diagnostics.Updater(self, 'none', v['diagnostic_period'])
+        self.diagnostics.add('jobs', self._jobs_status)
         self.get_logger().info(
             f'{self.part.name}: layers {v["first_layer"]}..{self.end_layer - 1}, grid '
             f'{self.grid.nx} x {self.grid.ny} voxels of {self.grid.voxel_size} mm, jobs in '
@@ -145,6 +150,24 @@ class ScannerBridge(Node):
                                       'starting anyway')
         self.write_next('first layer: nominal power')
 
+    def _jobs_status(self, stat: diagnostics.Status) -> None:
+        st = self.stats
+        if self.next_layer >= self.end_layer:
+            stat.summary(diagnostics.OK, f'all {self.end_layer} layers written')
+        else:
+            stat.summary(diagnostics.OK, f'next job: layer {self.next_layer}')
+        if st['tables_refused']:
+            stat.merge_summary(diagnostics.WARN, f"{st['tables_refused']} power table(s) "
+                               "refused (see the node's log)")
+        stat.add('next layer', self.next_layer)
+        stat.add('jobs written', st['jobs'])
+        stat.add('tables used', st['tables'])
+        stat.add('tables refused', st['tables_refused'])
+        stat.add('jobs with the last good powers (no table in time)', st['last_good_jobs'])
+        stat.add('powers replaced (bad values)', st['powers_replaced'])
+        stat.add('changes limited to max_change', st['changes_limited'])
+        stat.add('last job', st['last_why'])
+
     # ------------------------------------------------------------------ tables
 
     def check_table(self, msg: PowerTable) -> Optional[np.ndarray]:
@@ -155,19 +178,25 @@ class ScannerBridge(Node):
             kind = 'stale' if msg.layer < self.next_layer else 'early'
             log.warning(f'power table for layer {msg.layer} ignored ({kind}): the next job is '
                         f'layer {self.next_layer}')
+            self.stats['tables_refused'] += 1
             return None
         grid = grid_from_msg(msg.grid)
         if not grids_match(grid, self.grid):
             log.error(f'power table for layer {msg.layer} rejected: grid {grid} is not the '
                       f'plan grid {self.grid}')
+            self.stats['tables_refused'] += 1
             return None
         power = float32_field(msg.power)
         if power.size != self.grid.num_voxels:
             log.error(f'power table for layer {msg.layer} rejected: {power.size} powers for '
                       f'{self.grid.num_voxels} voxels')
+            self.stats['tables_refused'] += 1
             return None
         safe = safe_table(power, self.last_good, v['nominal_power'], v['min_power'],
                           v['max_power'], v['max_change'])
+        self.stats['tables'] += 1
+        self.stats['powers_replaced'] += int(safe.num_bad)
+        self.stats['changes_limited'] += int(safe.num_limited)
         if safe.num_bad:
             log.warning(f'power table for layer {msg.layer}: {safe.num_bad} powers that are '
                         f'inf, negative or outside [{v["min_power"]}, {v["max_power"]}] W '
@@ -204,6 +233,7 @@ class ScannerBridge(Node):
             self._timer.cancel()
             self._timer = None
         if self.next_layer < self.end_layer:
+            self.stats['last_good_jobs'] += 1
             self.write_next(f'no table within {self.values["table_timeout"]} s: last good '
                             'powers')
 
@@ -239,6 +269,9 @@ class ScannerBridge(Node):
             f'layer {layer}: {xml.name} ({plan.num_samples} samples, powers '
             f'{self.last_good.min():.1f}..{self.last_good.max():.1f} W; {why})')
         self.next_layer += 1
+        self.stats['jobs'] += 1
+        self.stats['last_why'] = f'layer {layer}: {why}'
+        self.diagnostics.force_update()
         if self.next_layer < self.end_layer:
             self._plan = plan_layer(self.part, self.next_layer, self.scan, self.grid)
         else:

@@ -12,6 +12,11 @@ answer during it. The map callback takes the live gain and the table's stamp bef
 hands the update over: a parameter change stamped before a table was in effect for it, as
 ``pbf replay`` assumes. A stop during an update publishes nothing of it and saves no state:
 the restarted node learns from the same (latched) map again.
+
+Each published table also goes out as ``/pbf/power_table/image`` (32FC1, W) and
+``/pbf/power_table/preview`` (rgb8, viridis from the table's min_power to max_power), the
+plate seen from above; the controller's law, reference, gain, layer, rejected maps and
+waiting updates are on ``/diagnostics``.
 """
 
 import math
@@ -23,12 +28,13 @@ from pbf_core import run_files
 from pbf_core.silc import CONFIG_DESCRIPTIONS, LAWS, SilcConfig, SilcController
 from pbf_core.thermal import STEEL
 from pbf_interfaces.msg import PowerTable, VoxelMap
-from pbf_tools import qos
-from pbf_tools.conversions import float32_field, grid_from_msg, power_table_msg
+from pbf_tools import diagnostics, qos
+from pbf_tools.conversions import float32_field, grid_from_msg, map_image_msgs, power_table_msg
 from pbf_tools.noderun import run_node
 from pbf_tools.params import declare, Param
 from pbf_tools.worker import Job, Worker
 from rclpy.node import Node
+from sensor_msgs.msg import Image
 
 if TYPE_CHECKING:
     from pbf_core.control_model import ModelConfig
@@ -85,6 +91,9 @@ PARAMS = (
           read_only=True),
     Param('output_dir', '', "folder for power_<layer>.npz of every published table ('' = none)",
           read_only=True),
+    Param('table_images', True, 'publish each table as pbf/power_table/image (32FC1) and '
+          'pbf/power_table/preview (rgb8, min_power..max_power)', read_only=True),
+    diagnostics.PERIOD_PARAM,
 )
 
 
@@ -124,6 +133,15 @@ class SilcNode(Node):
         self.controller = SilcController.resume(self.state_dir, self.config)
         self.pub = self.create_publisher(PowerTable, 'pbf/power_table', qos.LATCHED_QOS)
         self.worker = Worker(self, 'silc_updates')
+        self.image_pubs = None
+        if v['table_images']:
+            self.image_pubs = (
+                self.create_publisher(Image, 'pbf/power_table/image', qos.LATCHED_QOS),
+                self.create_publisher(Image, 'pbf/power_table/preview', qos.LATCHED_QOS))
+        self.stats = {'maps': 0, 'rejected': 0, 'last_rejection': '', 'tables': 0,
+                      'error_rms': float('nan'), 'controlled': False}
+        self.diagnostics = diagnostics.Updater(self, 'none', v['diagnostic_period'])
+        self.diagnostics.add('controller', self._controller_status)
         self.sub = self.create_subscription(VoxelMap, 'pbf/voxel_map', self.on_map,
                                             qos.LATCHED_SUB_QOS)
         st = self.controller.state
@@ -137,6 +155,47 @@ class SilcNode(Node):
             self.publish(table)
         else:
             self.get_logger().info(f'fresh controller (state in {self.state_dir})')
+
+    def _controller_status(self, stat: diagnostics.Status) -> None:
+        st = self.stats
+        state = self.controller.state
+        c = self.config
+        law = getattr(c, 'law', 'p')
+        ref = state.reference
+        if state.last_layer is None or state.last_layer < 0:
+            stat.summary(diagnostics.OK, f'waiting for the first map (control from layer '
+                         f'{c.start_layer})')
+        else:
+            mode = 'control' if st['controlled'] else 'open loop'
+            stat.summary(diagnostics.OK, f'map of layer {state.last_layer} -> table for layer '
+                         f'{state.table_layer}, {mode}')
+        running = self.worker.current
+        if running is not None:
+            stat.merge_summary(diagnostics.OK, f'learning from the map of {running.name}')
+        if st['rejected']:
+            stat.merge_summary(diagnostics.WARN, f"{st['rejected']} map(s) rejected, the last: "
+                               f"{st['last_rejection']}")
+        stat.add('law', {'p': 'P-type, u + gamma (y_d - y)'}.get(law, law))
+        stat.add('gamma [W/px]', c.gamma)
+        stat.add('reference y_d [px]', 'not yet known' if ref is None else ref)
+        stat.add('control start layer', c.start_layer)
+        stat.add('last map layer', '-' if state.last_layer is None else state.last_layer)
+        stat.add('maps accepted', st['maps'])
+        stat.add('maps rejected', st['rejected'])
+        stat.add('maps waiting (queue depth)', len(self.worker.queued))
+        stat.add('tables published', st['tables'])
+        stat.add('rms error of the last map [px]', st['error_rms'])
+
+    def reject(self, layer: int, reason: str, level: str) -> None:
+        """Log a rejected map and count it for /diagnostics."""
+        self.stats['rejected'] += 1
+        self.stats['last_rejection'] = f'layer {layer}: {reason}'
+        text = f'voxel map of layer {layer} rejected: {reason}'
+        if level == 'error':
+            self.get_logger().error(text)
+        else:
+            self.get_logger().warning(text)
+        self.diagnostics.force_update()
 
     def _tunable_config(self) -> SilcConfig:
         """Return the config with the live values of the tunable parameters."""
@@ -161,9 +220,7 @@ class SilcNode(Node):
         values = float32_field(msg.values)
         counts = np.frombuffer(msg.counts, dtype=np.uint32) if len(msg.counts) else None
         if counts is not None and counts.size != values.size:
-            self.get_logger().error(
-                f'voxel map of layer {msg.layer} rejected: {values.size} values but '
-                f'{counts.size} counts')
+            self.reject(msg.layer, f'{values.size} values but {counts.size} counts', 'error')
             return None
         part = counts > 0 if counts is not None else None
         return self.worker.submit(f'layer {msg.layer}', self.learn, int(msg.layer), values,
@@ -175,10 +232,12 @@ class SilcNode(Node):
         self.controller.config = config
         update = self.controller.update(layer, values, grid, part)
         if not update.accepted:
-            self.get_logger().warning(f'voxel map of layer {layer} rejected: {update.reason}')
+            self.reject(layer, update.reason, 'warning')
             return
         if self.worker.stopping:
             return
+        self.stats.update(maps=self.stats['maps'] + 1, error_rms=float(update.error_rms),
+                          controlled=bool(update.controlled))
         self.controller.save(self.state_dir)
         table = update.table
         self.save_table(table, update.reference, config.gamma)
@@ -205,11 +264,18 @@ class SilcNode(Node):
         """Publish a core power table (stamped now unless ``stamp`` is given)."""
         if table.grid is None:
             return
+        stamp = stamp if stamp is not None else self.get_clock().now().to_msg()
         qos.publish_acked(self.pub, power_table_msg(
             table.layer, table.grid, table.message_power(), table.nominal_power,
-            table.min_power, table.max_power,
-            stamp=stamp if stamp is not None else self.get_clock().now().to_msg()),
+            table.min_power, table.max_power, stamp=stamp),
             self.get_logger(), stop=self.worker.stop_event)
+        if self.image_pubs is not None:
+            # The 32FC1 image holds the powers as written (nominal where the message has NaN).
+            for pub, img in zip(self.image_pubs, map_image_msgs(
+                    table.power, table.grid, table.min_power, table.max_power, stamp)):
+                pub.publish(img)
+        self.stats['tables'] += 1
+        self.diagnostics.force_update()
 
     def stop_work(self) -> Optional[str]:
         """Stop the worker at its next safe point; return where the node was."""

@@ -5,6 +5,9 @@ it with the strict reader and the laser's power range, and runs it through
 :func:`pbf_core.plant.simulate_layer` (the core thermal model plus the melt-pool camera of
 :mod:`pbf_core.render`). It then publishes every frame on ``/pbf/melt_pool`` (paced at the
 sample rate with ``realtime``, else as fast as the subscribers take them) and a LayerDone.
+Every n-th frame's image also goes out on ``/pbf/melt_pool/image_raw`` (the frame's own
+``sensor_msgs/Image``, same stamp and frame_id) with its ``camera_info``, ``image_rate``
+times a second of frame time (0: no such topics); the node's health is on ``/diagnostics``.
 A job it must not run (missing or corrupt file, SHA-256 mismatch, rejected by the strict
 reader, a power outside the laser's range, a layer already run) is logged with one error
 line and skipped; the node keeps serving the next job.
@@ -21,8 +24,9 @@ from pbf_core.geometry import make_part, Part, part_spec_problem
 from pbf_core.render import FrameRenderer, NoiseModel
 from pbf_core.thermal import STEEL
 from pbf_interfaces.msg import LayerDone, LayerJob, MeltPoolFrame
-from pbf_tools import qos
+from pbf_tools import diagnostics, qos
 from pbf_tools.conversions import frame_msg
+from pbf_tools.frameimages import FrameImages, IMAGE_RATE_PARAM
 from pbf_tools.noderun import run_node
 from pbf_tools.params import declare, Param
 from pbf_tools.worker import Worker
@@ -107,6 +111,8 @@ PARAMS = (
     Param('wait_for_subscribers', 0, 'subscribers of both frames and LayerDone to wait for '
           'before running a job', 0, 100),
     Param('wait_timeout', 30.0, 'longest wait for those subscribers [s]', 0.0, 3600.0),
+    IMAGE_RATE_PARAM,
+    diagnostics.PERIOD_PARAM,
 )
 
 
@@ -179,33 +185,72 @@ class SimPlant(Node):
         self.progress: Optional[LayerProgress] = None
         self.worker = Worker(self, 'sim_plant_layers')
         self.create_subscription(LayerJob, 'pbf/job', self.on_job, qos.LATCHED_SUB_QOS)
+        self.images = FrameImages(self, v['image_rate'])
+        self.stats = {'frames': 0, 'layers': 0, 'refused': 0, 'last_layer': None,
+                      'realtime_factor': float('nan'), 'last_refusal': ''}
+        self.diagnostics = diagnostics.Updater(
+            self, f'simulated plant ({self.part.name})', v['diagnostic_period'])
+        self.diagnostics.add('frames', self._frames_status)
+        self.diagnostics.add('layer', self._layer_status)
         curve = v['absorptivity_curve']
         self.get_logger().info(
             f'{self.part.name}: window {self.state.shape} elements of {v["mesh_size"]} mm x '
             f'{v["layer_thickness"]} mm, noise level {v["noise_level"]}, seed {v["seed"]}, '
             f'absorptivity {"curve " + curve if curve else v["absorptivity"]}')
 
+    def _frames_status(self, stat: diagnostics.Status) -> None:
+        st = self.stats
+        stat.summary(diagnostics.OK, f"{st['frames']} frames published")
+        stat.add('frames published', st['frames'])
+        stat.add('images published', self.images.sent)
+        stat.add('image rate [Hz]', self.values['image_rate'])
+        stat.add('real-time factor (last layer)', st['realtime_factor'])
+
+    def _layer_status(self, stat: diagnostics.Status) -> None:
+        st = self.stats
+        progress = self.progress
+        if progress is not None:
+            stat.summary(diagnostics.OK, f'layer {progress.layer}: {progress.phase}, '
+                         f'{progress.sent} of {progress.expected} frames sent')
+        elif st['last_layer'] is None:
+            stat.summary(diagnostics.OK, 'waiting for a job')
+        else:
+            stat.summary(diagnostics.OK, f"layer {st['last_layer']} done, waiting for the next "
+                         'job')
+        if st['refused']:
+            stat.merge_summary(diagnostics.WARN, f"{st['refused']} job(s) refused, the last: "
+                               f"{st['last_refusal']} (see the node's log)")
+        stat.add('current layer', '-' if progress is None else progress.layer)
+        stat.add('layers run', st['layers'])
+        stat.add('jobs waiting (queue depth)', len(self.worker.queued))
+        stat.add('jobs refused', st['refused'])
+
+    def refuse(self, layer: int, reason: str) -> None:
+        """Log a refused job (one error line) and count it for /diagnostics."""
+        self.stats['refused'] += 1
+        self.stats['last_refusal'] = f'layer {layer}: {reason}'
+        self.get_logger().error(f'job for layer {layer} refused: {reason}')
+
     def load(self, msg: LayerJob) -> Optional[jobfile.ScanJob]:
         """Return the job to run, or None with one error line."""
         v = self.values
-        log = self.get_logger()
         if msg.layer in self.run_layers:
-            log.error(f'job for layer {msg.layer} refused: that layer was already run')
+            self.refuse(msg.layer, 'that layer was already run')
             return None
         path = Path(msg.job_path)
         try:
             data = jobfile.read_job_bytes(path, msg.sha256)
         except ValueError as exc:
-            log.error(f'job for layer {msg.layer} refused: {exc}')
+            self.refuse(msg.layer, str(exc))
             return None
         try:
             job = jobfile.read_job(data, strict=True,
                                    power_range=(v['min_power'], v['max_power']))
         except jobfile.JobFileError as exc:
-            log.error(f'job for layer {msg.layer} refused: {path}: {exc}')
+            self.refuse(msg.layer, f'{path}: {exc}')
             return None
         if job.layer_num != msg.layer:
-            log.error(f'job for layer {msg.layer} refused: {path} is for layer {job.layer_num}')
+            self.refuse(msg.layer, f'{path} is for layer {job.layer_num}')
             return None
         return job
 
@@ -279,7 +324,7 @@ class SimPlant(Node):
             result = plant.simulate_layer(job, self.state, config, rng, self.renderer)
         except ValueError as exc:
             if not self.worker.stopping:
-                self.get_logger().error(f'job for layer {layer} refused: {exc}')
+                self.refuse(layer, str(exc))
             self.progress = None
             return
         if self.worker.stopping:
@@ -303,6 +348,7 @@ class SimPlant(Node):
         period_ns = int(round(1e9 * period))
         stop = self.worker.stop_event
         progress.phase = 'publishing'
+        self.images.start_layer(sample_rate)
         for k in range(result.num_samples):
             if realtime:
                 delay = start + (k + 1) * period - time.monotonic()
@@ -310,9 +356,11 @@ class SimPlant(Node):
                     return False
             if stop.is_set():
                 return False
-            self.frame_pub.publish(frame_msg(
+            frame = frame_msg(
                 layer, k, result.frames[k], pos[k + 1, 0], pos[k + 1, 1], result.powers[k],
-                stamp=Time(nanoseconds=t0 + (k + 1) * period_ns).to_msg()))
+                stamp=Time(nanoseconds=t0 + (k + 1) * period_ns).to_msg())
+            self.frame_pub.publish(frame)
+            self.images.offer(frame)
             progress.sent = k + 1
         # every frame acknowledged before the layer's end, which must not be replaced unread
         progress.phase = 'waiting for the frames to be acknowledged'
@@ -326,6 +374,11 @@ class SimPlant(Node):
         if stop.is_set():
             return False
         t_pub = time.perf_counter() - t_pub
+        self.stats['frames'] += result.num_samples
+        self.stats['layers'] += 1
+        self.stats.update(realtime_factor=float(result.realtime_factor), last_layer=layer)
+        self.progress = None
+        self.diagnostics.force_update()
         self.get_logger().info(
             f'layer {layer}: {result.num_samples} frames, scan {result.scan_time:.3f} s, '
             f'thermal {result.thermal_time:.3f} s, render {result.render_time:.3f} s, '

@@ -9,10 +9,14 @@ import array
 from typing import Optional
 
 import numpy as np
+from pbf_core import imaging
 from pbf_core.grid import VoxelGrid
 from pbf_interfaces.msg import MeltPoolFrame, PowerTable, VoxelMap
 from pbf_interfaces.msg import VoxelGrid as VoxelGridMsg
-from sensor_msgs.msg import Image
+from sensor_msgs.msg import CameraInfo, Image
+
+#: Bytes per pixel of the image encodings the workspace writes and reads.
+IMAGE_ENCODINGS = {'mono8': (np.uint8, 1), '32FC1': (np.float32, 1), 'rgb8': (np.uint8, 3)}
 
 
 def grid_to_msg(grid: VoxelGrid) -> VoxelGridMsg:
@@ -99,3 +103,79 @@ def frame_image(msg: MeltPoolFrame) -> Optional[np.ndarray]:
     if img.encoding != 'mono8' or img.step != img.width or data.size != img.height * img.width:
         return None
     return data.reshape(img.height, img.width)
+
+
+def image_msg(pixels: np.ndarray, encoding: str, stamp=None, frame_id: str = '') -> Image:
+    """Return a ``sensor_msgs/Image`` of ``pixels`` (``Image.data`` set from bytes).
+
+    Parameters
+    ----------
+    pixels : numpy.ndarray
+        ``(h, w)`` for mono8 and 32FC1, ``(h, w, 3)`` for rgb8.
+    encoding : str
+        A key of :data:`IMAGE_ENCODINGS`.
+    stamp : builtin_interfaces.msg.Time, optional
+        The header stamp.
+    frame_id : str
+        The header frame.
+    """
+    dtype, channels = IMAGE_ENCODINGS[encoding]
+    data = np.ascontiguousarray(pixels, dtype=dtype)
+    if data.ndim != (2 if channels == 1 else 3):
+        raise ValueError(f'{encoding} needs a {"2" if channels == 1 else "3"}-D array, got '
+                         f'shape {data.shape}')
+    h, w = data.shape[:2]
+    img = Image(height=int(h), width=int(w), encoding=encoding, is_bigendian=0,
+                step=int(w * channels * data.itemsize))
+    img.data = data.tobytes()
+    img.header.frame_id = frame_id
+    if stamp is not None:
+        img.header.stamp = stamp
+    return img
+
+
+def image_pixels(img: Image) -> np.ndarray:
+    """Return the pixels of an Image of :data:`IMAGE_ENCODINGS` (a read-only numpy view).
+
+    Raises
+    ------
+    ValueError
+        On another encoding, a big-endian image, or a size that does not match.
+    """
+    if img.encoding not in IMAGE_ENCODINGS or img.is_bigendian:
+        raise ValueError(f'cannot read a {img.encoding!r} image (big-endian '
+                         f'{bool(img.is_bigendian)})')
+    dtype, channels = IMAGE_ENCODINGS[img.encoding]
+    row = img.width * channels * np.dtype(dtype).itemsize
+    buf = np.frombuffer(bytes(img.data), dtype=np.uint8)
+    if img.step < row or buf.size != img.step * img.height:
+        raise ValueError(f'{img.encoding} image {img.width}x{img.height}: step {img.step}, '
+                         f'{buf.size} bytes')
+    rows = buf.reshape(img.height, img.step)[:, :row]
+    out = np.ascontiguousarray(rows).view(dtype).reshape(img.height, img.width, channels)
+    return out[:, :, 0] if channels == 1 else out
+
+
+def camera_info_msg(img: Image) -> CameraInfo:
+    """Return the CameraInfo of an uncalibrated camera's image (size, stamp and frame only).
+
+    A melt-pool camera looks along the laser and the workspace holds no calibration of it,
+    so K, R and P are zero, which ROS reads as uncalibrated.
+    """
+    info = CameraInfo(height=img.height, width=img.width, distortion_model='plumb_bob')
+    info.d = [0.0] * 5
+    info.header = img.header
+    return info
+
+
+def map_image_msgs(values: np.ndarray, grid: VoxelGrid, vmin: float, vmax: float,
+                   stamp=None, frame_id: str = 'build_plate') -> tuple:
+    """Return the 32FC1 image and the rgb8 preview of a map or table on ``grid``.
+
+    The pictures show the plate from above (:func:`pbf_core.imaging.map_rows`: row 0 is the
+    grid's last row); the 32FC1 image holds the values (NaN where none), the preview the
+    viridis colour of each from ``vmin`` to ``vmax``.
+    """
+    rows = imaging.map_rows(values, (grid.ny, grid.nx))
+    return (image_msg(rows, '32FC1', stamp, frame_id),
+            image_msg(imaging.colour_map(rows, vmin, vmax), 'rgb8', stamp, frame_id))

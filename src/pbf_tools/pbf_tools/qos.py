@@ -4,6 +4,10 @@
 The stream and latched profiles follow DESIGN.md section 5: ``/pbf/melt_pool`` is
 RELIABLE + KEEP_ALL (KEEP_LAST drops frames once a subscriber lags, whatever the depth);
 job, layer-done, voxel-map and power-table topics are RELIABLE + TRANSIENT_LOCAL, depth 1.
+The viewer topics follow REP 2003 (sensor data and map QoS): an image stream is offered
+RELIABLE + KEEP_LAST (the system default, so reliable and best-effort subscribers both
+match) and read best effort (sensor data); a map image is latched like its map; /diagnostics
+is RELIABLE + KEEP_LAST, volatile, as diagnostic_updater publishes it.
 The helpers build the profiles the tools need at run time (from command-line flags, from
 the publishers found in the graph, from the profiles stored in a bag) out of these names.
 """
@@ -33,6 +37,29 @@ LATCHED_QOS = QoSProfile(
     depth=1,
     reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+#: Image streams (``/pbf/melt_pool/image_raw``, ``camera_info``, the live voxel map): REP
+#: 2003's driver profile, the system default made explicit (keep last 10, reliable, volatile).
+IMAGE_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=10,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE)
+
+#: Subscriptions to image streams: REP 2003's consumer profile (``qos_profile_sensor_data``:
+#: best effort, keep last 5), so a slow viewer never holds the publisher back.
+IMAGE_SUB_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=5,
+    reliability=ReliabilityPolicy.BEST_EFFORT,
+    durability=DurabilityPolicy.VOLATILE)
+
+#: ``/diagnostics`` (diagnostic_msgs/DiagnosticArray, ~1 Hz from every node).
+DIAGNOSTICS_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=10,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE)
 
 #: Longest wait [s] of :func:`publish_acked` for every matched reader to acknowledge.
 ACK_TIMEOUT = 5.0

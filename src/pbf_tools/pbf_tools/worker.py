@@ -140,6 +140,17 @@ class Worker:
         return job
 
     @property
+    def current(self) -> Optional[Job]:
+        """Return the running job, or None."""
+        return self._current
+
+    @property
+    def queued(self) -> Tuple[Job, ...]:
+        """Return the jobs waiting to run, in order (a node's queue depth on /diagnostics)."""
+        with self._lock:
+            return tuple(self._queue)
+
+    @property
     def busy(self) -> bool:
         """Return True while a job runs or waits to run."""
         with self._lock:

@@ -15,20 +15,29 @@ and that layer's map lacked 60 voxels.
 
 Frames that arrive before their job (a replay, a race between topics) are held, up to
 ``max_pending`` frames; frames of a layer already published are counted as late and dropped.
+
+For viewers: each map also goes out as ``/pbf/voxel_map/image`` (32FC1, the values) and
+``/pbf/voxel_map/preview`` (rgb8, viridis from ``preview_min`` to ``preview_max``), the plate
+seen from above (row 0 = largest y); while a layer is collected, its map so far goes out on
+``/pbf/voxel_map/live`` every ``live_period`` s. Health (frames received, late, waiting,
+rejected; the current layer; the LayerDone-to-map latency; frames that stopped mid-layer) is
+on ``/diagnostics``.
 """
 
 from pathlib import Path
+import time
 from typing import Any, Dict, List, Mapping, Optional
 
 from pbf_core import jobfile, meltpool
 from pbf_core.voxelize import job_accumulator, LayerAccumulator, save_layer_npz
 from pbf_interfaces.msg import LayerDone, LayerJob, MeltPoolFrame, VoxelMap
-from pbf_tools import qos
-from pbf_tools.conversions import grid_from_msg, voxel_map_msg
+from pbf_tools import diagnostics, qos
+from pbf_tools.conversions import grid_from_msg, map_image_msgs, voxel_map_msg
 from pbf_tools.noderun import run_node
 from pbf_tools.params import declare, Param
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
+from sensor_msgs.msg import Image
 
 PARAMS = (
     Param('output_dir', 'layers', 'folder of the layer_<l>.npz files', read_only=True),
@@ -48,6 +57,17 @@ PARAMS = (
     Param('max_pending', 200000, 'frames held while their job has not arrived', 0, 10000000),
     Param('batch_size', 256, 'frames per vectorised feature computation', 1, 65536,
           read_only=True),
+    Param('map_images', True, 'publish each map as pbf/voxel_map/image (32FC1) and '
+          'pbf/voxel_map/preview (rgb8)', read_only=True),
+    Param('preview_min', 0.0, "value of the preview's first colour (viridis) [feature unit]",
+          -1.0e6, 1.0e6, read_only=True),
+    Param('preview_max', 100.0, "value of the preview's last colour [feature unit]",
+          -1.0e6, 1.0e6, read_only=True),
+    Param('live_period', 0.5, 'seconds between two partial maps of the layer being collected '
+          'on pbf/voxel_map/live (0 = none)', 0.0, 3600.0, read_only=True),
+    Param('stall_timeout', 1.0, 'seconds without a frame, mid-layer before its LayerDone, '
+          'after which /diagnostics reports the frame stream stopped (ERROR)', 0.01, 3600.0),
+    diagnostics.PERIOD_PARAM,
 )
 
 
@@ -73,10 +93,82 @@ class Voxelizer(Node):
         self.num_pending = 0
         self.late = 0
         self.grace_timers = {}
+        if v['preview_max'] <= v['preview_min']:
+            raise ValueError(f"preview_max ({v['preview_max']}) must be above preview_min "
+                             f"({v['preview_min']})")
         self.pub = self.create_publisher(VoxelMap, 'pbf/voxel_map', qos.LATCHED_QOS)
+        self.image_pubs = None
+        if v['map_images']:
+            self.image_pubs = (
+                self.create_publisher(Image, 'pbf/voxel_map/image', qos.LATCHED_QOS),
+                self.create_publisher(Image, 'pbf/voxel_map/preview', qos.LATCHED_QOS))
+        self.live_pub = None
+        if v['live_period'] > 0:
+            self.live_pub = self.create_publisher(VoxelMap, 'pbf/voxel_map/live', qos.IMAGE_QOS)
+            self.create_timer(v['live_period'], self.publish_live)
+        self.stats = {'received': 0, 'dropped': 0, 'maps': 0, 'incomplete': 0,
+                      'latency_last': float('nan'), 'latency_max': 0.0, 'last_map': None,
+                      'last_frame': None, 'last_frame_layer': None}
+        self.done_times: Dict[int, float] = {}
+        self.live_sent: Dict[int, int] = {}
+        self.diagnostics = diagnostics.Updater(self, 'none', v['diagnostic_period'])
+        self.diagnostics.add('frames', self._frames_status)
+        self.diagnostics.add('layer', self._layer_status)
         self.create_subscription(LayerJob, 'pbf/job', self.on_job, qos.LATCHED_SUB_QOS)
         self.create_subscription(MeltPoolFrame, 'pbf/melt_pool', self.on_frame, qos.STREAM_QOS)
         self.create_subscription(LayerDone, 'pbf/layer_done', self.on_done, qos.LATCHED_SUB_QOS)
+
+    # ------------------------------------------------------------------ diagnostics
+
+    def _frames_status(self, stat: diagnostics.Status) -> None:
+        st = self.stats
+        rejected: Dict[str, int] = {}
+        for acc in self.layers.values():
+            for k, n in acc.rejects.items():
+                rejected[k] = rejected.get(k, 0) + n
+        for k, n in st.get('rejected', {}).items():
+            rejected[k] = rejected.get(k, 0) + n
+        bad = {k: n for k, n in rejected.items() if n}
+        received = st['received'] + sum(acc.samples_received for acc in self.layers.values())
+        stat.summary(diagnostics.OK, f'{received} frames received')
+        if self.late or st['dropped'] or bad:
+            stat.merge_summary(diagnostics.WARN, f'{self.late} late, {st["dropped"]} dropped '
+                               f"(no job), rejected {bad or 0}: see the node's log")
+        stat.add('frames received', received)
+        stat.add('frames late (layer already published)', self.late)
+        stat.add('frames dropped (too many waiting for their job)', st['dropped'])
+        stat.add('frames waiting for their job (queue depth)', self.num_pending)
+        for k, n in sorted(rejected.items()):
+            stat.add(f'frames rejected: {k}', n)
+
+    def _layer_status(self, stat: diagnostics.Status) -> None:
+        st = self.stats
+        now = time.monotonic()
+        open_layers = sorted(self.layers)
+        if open_layers:
+            layer = open_layers[-1]
+            acc = self.layers[layer]
+            stat.summary(diagnostics.OK, f'collecting layer {layer}: {acc.samples_received} '
+                         f'of {acc.num_samples} frames')
+            since = None if st['last_frame'] is None else now - st['last_frame']
+            if (st['last_frame_layer'] == layer and layer not in self.done and since is not None
+                    and since > self.values['stall_timeout'] and not acc.complete):
+                stat.summary(diagnostics.ERROR, f'frames of layer {layer} stopped {since:.1f} s '
+                             f'ago at {acc.samples_received} of {acc.num_samples}: check that '
+                             'the camera (or plant) is running and publishing (ros2 topic hz '
+                             '/pbf/melt_pool)')
+        else:
+            stat.summary(diagnostics.OK, 'waiting for a job' if st['last_map'] is None
+                         else f'layer {st["last_map"]} published, waiting for the next job')
+        if st['incomplete']:
+            stat.merge_summary(diagnostics.WARN, f"{st['incomplete']} map(s) published with "
+                               'frames missing')
+        stat.add('current layer', open_layers[-1] if open_layers else '-')
+        stat.add('last map', '-' if st['last_map'] is None else st['last_map'])
+        stat.add('maps published', st['maps'])
+        stat.add('maps with frames missing', st['incomplete'])
+        stat.add('layer-end latency, last [ms]', 1e3 * st['latency_last'])
+        stat.add('layer-end latency, max [ms]', 1e3 * st['latency_max'])
 
     # ------------------------------------------------------------------ jobs
 
@@ -131,6 +223,8 @@ class Voxelizer(Node):
         """Route a frame to its layer."""
         layer = msg.layer
         acc = self.layers.get(layer)
+        self.stats['last_frame'] = time.monotonic()
+        self.stats['last_frame_layer'] = layer
         if acc is not None:
             self.add(acc, msg)
             if acc.complete and layer in self.done:
@@ -143,6 +237,7 @@ class Voxelizer(Node):
             self.pending.setdefault(layer, []).append(msg)
             self.num_pending += 1
         else:
+            self.stats['dropped'] += 1
             self.get_logger().error(f'frame of layer {layer} dropped: {self.num_pending} frames '
                                     'already wait for their job', throttle_duration_sec=5.0)
 
@@ -152,6 +247,7 @@ class Voxelizer(Node):
         if layer in self.published or layer in self.done:
             return
         self.done[layer] = msg
+        self.done_times[layer] = time.monotonic()
         self.try_finish(layer)
 
     def try_finish(self, layer: int) -> None:
@@ -183,6 +279,13 @@ class Voxelizer(Node):
                             result.unit, stamp=self.get_clock().now().to_msg())
         msg.header.frame_id = 'build_plate'
         qos.publish_acked(self.pub, msg, self.get_logger())
+        if self.image_pubs is not None:
+            v = self.values
+            for pub, img in zip(self.image_pubs, map_image_msgs(
+                    result.y_s, result.grid, v['preview_min'], v['preview_max'],
+                    msg.header.stamp)):
+                pub.publish(img)
+        self.account(layer, result)
         rejected = {k: n for k, n in result.rejects.items() if n}
         sent = '' if done is None else f', {done.samples_sent} sent'
         text = (f'layer {layer}: map of {int((result.counts > 0).sum())} voxels from '
@@ -199,6 +302,36 @@ class Voxelizer(Node):
                  'frames received, no voxel map published'
                  for layer, acc in sorted(self.layers.items())]
         return '; '.join(texts) or None
+
+    def account(self, layer: int, result) -> None:
+        """Count a published map for /diagnostics and publish them at once."""
+        st = self.stats
+        st['received'] += result.samples_received
+        st['maps'] += 1
+        st['incomplete'] += int(not result.complete)
+        st['last_map'] = layer
+        merged = st.setdefault('rejected', {})
+        for k, n in result.rejects.items():
+            merged[k] = merged.get(k, 0) + n
+        done_at = self.done_times.pop(layer, None)
+        if done_at is not None:
+            st['latency_last'] = time.monotonic() - done_at
+            st['latency_max'] = max(st['latency_max'], st['latency_last'])
+        self.live_sent.pop(layer, None)
+        self.diagnostics.force_update()
+
+    def publish_live(self) -> None:
+        """Publish the map so far of each layer being collected that got frames since."""
+        for layer, acc in list(self.layers.items()):
+            if acc.grid is None or acc.samples_received == self.live_sent.get(layer, 0):
+                continue
+            self.live_sent[layer] = acc.samples_received
+            y_s, counts = acc.snapshot()
+            msg = voxel_map_msg(layer, acc.grid, y_s, counts, acc.samples_received,
+                                acc.num_samples, acc.feature, acc.unit,
+                                stamp=self.get_clock().now().to_msg())
+            msg.header.frame_id = 'build_plate'
+            self.live_pub.publish(msg)
 
 
 def main(args=None) -> None:
