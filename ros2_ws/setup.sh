@@ -24,6 +24,18 @@ stamp_inputs() {
 }
 want=$(stamp_inputs | sha256sum | cut -d' ' -f1)
 
+# Headless Chromium (Debian's package) opens the run reports in the tests.
+if ! command -v chromium >/dev/null 2>&1; then
+  if [[ $(id -u) == 0 ]] && command -v apt-get >/dev/null 2>&1; then
+    echo "setup: installing Debian's chromium (report tests)"
+    export DEBIAN_FRONTEND=noninteractive
+    apt-get update -qq && apt-get install -y -qq --no-install-recommends chromium >/dev/null \
+      || echo "setup: chromium could not be installed; the report's browser test will fail" >&2
+  else
+    echo "setup: chromium missing (install Debian's chromium as root for the report test)" >&2
+  fi
+fi
+
 if [[ -f $venv/.pbf_stamp && $(cat "$venv/.pbf_stamp") == "$want" ]]; then
   echo "setup: venv up to date ($venv)"
   exit 0

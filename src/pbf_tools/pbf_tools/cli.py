@@ -1,4 +1,4 @@
-"""The ``pbf`` command: plan, job, analyze, demo, report, replay, plant-curve, tune.
+"""The ``pbf`` command: plan, job, analyze, demo, report, replay, plant-curve, tune, view.
 
 Every subcommand exits non-zero with a one-line reason on bad arguments or files; none
 prints a traceback for a user error.
@@ -33,7 +33,19 @@ def _parser() -> argparse.ArgumentParser:
     p.set_defaults(func=replay.main)
     plantcurve.add_parser(sub)
     tune.add_parser(sub)
+    p = sub.add_parser('view', help='serve a running build to Foxglove (WebSocket server)')
+    p.add_argument('--host', default='127.0.0.1', help='address to listen on (127.0.0.1)')
+    p.add_argument('--port', type=int, default=8765,
+                   help='port (8765; 0: any free one, printed)')
+    p.add_argument('--write-layout', metavar='FILE',
+                   help='write the Foxglove layout (config/foxglove_layout.json) and exit')
+    p.set_defaults(func=_view)
     return parser
+
+
+def _view(args: argparse.Namespace) -> int:
+    from . import liveview
+    return liveview.main(args)
 
 
 def _report(args: argparse.Namespace) -> int:

@@ -14,7 +14,7 @@ Run directory::
     jobs/              scan_<layer>.xml and scan_<layer>.rtc5 written by the bridge
     layers/            layer_<l>.npz (voxelizer) and power_<l>.npz (SILC)
     silc_state/        the SILC node's saved state
-    bag/               rosbag2 bag, MCAP storage, of the five /pbf topics
+    bag/               rosbag2 bag, MCAP storage, of the five /pbf topics and /diagnostics
     logs/<node>.log    each process's output
     report/index.html  the figures;  summary.json  per-layer metrics
 """
@@ -38,8 +38,12 @@ from .procs import allocate_domain, ProcessGroup, stop_requests, tail
 # /parameter_events holds every parameter change made while the build runs (for example
 # ``ros2 param set /silc gamma 0.25``); ``pbf replay`` re-applies them at the same layer.
 PARAMETER_EVENTS = '/parameter_events'
+# /diagnostics: every node's health about once a second (pbf_tools.diagnostics).
 TOPICS = ('/pbf/job', '/pbf/melt_pool', '/pbf/layer_done', '/pbf/voxel_map',
-          '/pbf/power_table', PARAMETER_EVENTS)
+          '/pbf/power_table', PARAMETER_EVENTS, '/diagnostics')
+
+VIEW_START_TIMEOUT = 30.0
+"""Longest wait [s] of ``pbf demo --view`` for the live view to serve."""
 
 NODES = (
     # (name, package, executable, params-table module)
@@ -398,8 +402,35 @@ def start_environment(run_dir: Path):
     return domain, ProcessGroup(run_dir / 'logs', env)
 
 
-def run_demo(config: RunConfig, run_dir: Path, out=sys.stdout) -> int:
-    """Run the demo of ``config`` into ``run_dir``; return the exit code."""
+def start_view(group: ProcessGroup, port: int, interrupted: Dict[str, bool]) -> str:
+    """Start ``pbf view --port PORT`` in the run's group; return its ws:// URL once it serves.
+
+    Raises
+    ------
+    DemoError
+        When it exits or does not serve within :data:`VIEW_START_TIMEOUT`.
+    """
+    proc = group.start('view', [sys.executable, '-m', 'pbf_tools.cli', 'view', '--port',
+                                str(port)])
+    deadline = time.monotonic() + VIEW_START_TIMEOUT
+    marker = 'pbf view: serving '
+    while time.monotonic() < deadline and not interrupted['flag']:
+        for line in tail(proc.log_path, 50).splitlines():
+            if line.startswith(marker):
+                return line[len(marker):].split()[0]
+        check_alive(group)
+        time.sleep(0.05)
+    raise DemoError(f'the live view did not start within {VIEW_START_TIMEOUT:.0f} s; see '
+                    f'{proc.log_path}')
+
+
+def run_demo(config: RunConfig, run_dir: Path, out=sys.stdout,
+             view_port: Optional[int] = None) -> int:
+    """Run the demo of ``config`` into ``run_dir``; return the exit code.
+
+    With ``view_port`` the live view (``pbf view``) serves the build on that port (0: any
+    free one) and its ws:// URL is printed before the nodes start.
+    """
     num_layers = config.layers
     bag_dir = run_dir / 'bag'
     config, commands = prepare_run_dir(run_dir, config, NODES, ('jobs',))
@@ -419,6 +450,10 @@ def run_demo(config: RunConfig, run_dir: Path, out=sys.stdout) -> int:
                   'gamma 0.25)', file=out)
             print(f'pbf demo: plant {config.plant_description()}', file=out, flush=True)
             monitor = Monitor(domain.domain_id, run_dir / 'layers')
+            if view_port is not None:
+                url = start_view(group, view_port, interrupted)
+                print(f'pbf demo: live view {url} (Foxglove: Open connection, Foxglove '
+                      'WebSocket; layout config/foxglove_layout.json)', file=out, flush=True)
             group.start('recorder',
                         ['ros2', 'bag', 'record', '-o', str(bag_dir)] + list(TOPICS))
             for name, cmd in commands:
@@ -594,6 +629,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--open-loop', action='store_true', help='nominal power throughout')
     parser.add_argument('--params', help='YAML of parameter sections (e.g. a params.yaml)')
     parser.add_argument('--out', help='run directory (default runs/<part>-<time>)')
+    parser.add_argument('--view', action='store_true',
+                        help='serve the build live to Foxglove (pbf view) and print its URL')
+    parser.add_argument('--view-port', type=int, default=8765,
+                        help='port of the live view (8765; 0: any free one)')
 
 
 def main(args: argparse.Namespace) -> int:
@@ -601,7 +640,10 @@ def main(args: argparse.Namespace) -> int:
     try:
         config = build_params(args)
         run_dir = Path(args.out) if args.out else default_run_dir(config.part)
-        return run_demo(config, run_dir.resolve())
+        if not 0 <= args.view_port <= 65535:
+            raise DemoError(f'--view-port must be 0..65535, got {args.view_port}')
+        return run_demo(config, run_dir.resolve(),
+                        view_port=args.view_port if args.view else None)
     except DemoError as exc:
         print(f'pbf demo: {exc}', file=sys.stderr)
         return 2
