@@ -21,43 +21,28 @@ prebuilt) and its LayerDone, then waits for the VoxelMap. Reported:
   baseline the 100 ms target.
 """
 
-import os
-from pathlib import Path
 import sys
-import tempfile
 import time
 
-from benchlib import emit, ros_peer
+from benchlib import constant_job, cpu_seconds, emit, RosPeer
 import numpy as np
-
-
-def cpu_seconds(pid: int) -> float:
-    fields = Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
 
 
 def main() -> None:
     from rclpy.serialization import serialize_message
 
-    from pbf_core import jobfile
     from pbf_core.geometry import half_ellipsoid
-    from pbf_core.scanpath import part_grid, plan_layer, ScanParams
+    from pbf_core.scanpath import part_grid, ScanParams
     from pbf_interfaces.msg import LayerDone, LayerJob, MeltPoolFrame, PowerTable, VoxelMap
-    from pbf_tools.conversions import frame_msg, grid_to_msg
-    from pbf_tools.procs import allocate_domain, ProcessGroup
+    from pbf_tools.conversions import frame_msg
     from pbf_tools.qos import LATCHED_QOS, STREAM_QOS
 
     part = half_ellipsoid()
     scan = ScanParams(voxel_size=0.5)
     grid = part_grid(part, 0.5, 1.0)
     layers = [part.largest_layer()] + [1, 2, 3, 4]
-    domain = allocate_domain()
-    tmp = Path(tempfile.mkdtemp(prefix='bench_vox_'))
-    env = dict(os.environ, ROS_DOMAIN_ID=str(domain.domain_id),
-               ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
-    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-    group = ProcessGroup(tmp / 'logs', env)
-    ctx, node, ex = ros_peer(domain.domain_id, 'bench_voxelizer')
+    peer = RosPeer('bench_vox_', 'bench_voxelizer')
+    node, ex, tmp, group = peer.node, peer.executor, peer.tmp, peer.group
     maps = {}
     node.create_subscription(VoxelMap, '/pbf/voxel_map', lambda m: maps.update({m.layer: m}),
                              LATCHED_QOS)
@@ -85,12 +70,9 @@ def main() -> None:
         cpu = 0.0
         latency = to_table = None
         for layer in layers:
-            plan = plan_layer(part, layer, scan, grid)
-            path = tmp / f'scan_{layer}.xml'
-            sha = jobfile.write_job(plan, np.full(grid.num_voxels, 250.0), path)
-            pub_job.publish(LayerJob(layer=layer, job_path=str(path), sha256=sha,
-                                     num_samples=plan.num_samples, sample_rate=2000.0,
-                                     grid=grid_to_msg(grid)))
+            plan, job = constant_job(part, grid, layer, scan, tmp)
+            sha = job.sha256
+            pub_job.publish(job)
             frames = [serialize_message(frame_msg(
                 layer, k, (rng.random((64, 64)) * 120).astype(np.uint8)))
                 for k in range(plan.num_samples)]
@@ -145,11 +127,7 @@ def main() -> None:
         emit('layer_end_to_power_table_ms', round(1e3 * to_table, 1), 'ms', 100.0,
              round(1e3 * to_table / 100.0, 3))
     finally:
-        group.stop_all()
-        ex.shutdown()
-        node.destroy_node()
-        ctx.try_shutdown()
-        domain.release()
+        peer.close()
 
 
 if __name__ == '__main__':
