@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any, Mapping, Optional, TYPE_CHECKING
 
 import numpy as np
-from pbf_core import run_files
+from pbf_core import imaging, run_files
 from pbf_core.silc import CONFIG_DESCRIPTIONS, LAWS, SilcConfig, SilcController
 from pbf_core.thermal import STEEL
 from pbf_interfaces.msg import PowerTable, VoxelMap
@@ -135,6 +135,7 @@ class SilcNode(Node):
         self.worker = Worker(self, 'silc_updates')
         self.image_pubs = None
         if v['table_images']:
+            imaging.colour_table()   # loaded now, not in the first update
             self.image_pubs = (
                 self.create_publisher(Image, 'pbf/power_table/image', qos.LATCHED_QOS),
                 self.create_publisher(Image, 'pbf/power_table/preview', qos.LATCHED_QOS))
@@ -224,7 +225,8 @@ class SilcNode(Node):
             return None
         part = counts > 0 if counts is not None else None
         return self.worker.submit(f'layer {msg.layer}', self.learn, int(msg.layer), values,
-                                  grid, part, config, stamp)
+                                  grid, part, config, stamp,
+                                  on_done=lambda _: self.diagnostics.force_update())
 
     def learn(self, layer: int, values: np.ndarray, grid, part: Optional[np.ndarray],
               config: SilcConfig, stamp) -> None:
@@ -265,17 +267,17 @@ class SilcNode(Node):
         if table.grid is None:
             return
         stamp = stamp if stamp is not None else self.get_clock().now().to_msg()
+        if self.image_pubs is not None:
+            # Before the table, which ends the update: the 32FC1 image holds the powers as
+            # written (nominal where the message has NaN).
+            for pub, img in zip(self.image_pubs, map_image_msgs(
+                    table.power, table.grid, table.min_power, table.max_power, stamp)):
+                pub.publish(img)
         qos.publish_acked(self.pub, power_table_msg(
             table.layer, table.grid, table.message_power(), table.nominal_power,
             table.min_power, table.max_power, stamp=stamp),
             self.get_logger(), stop=self.worker.stop_event)
-        if self.image_pubs is not None:
-            # The 32FC1 image holds the powers as written (nominal where the message has NaN).
-            for pub, img in zip(self.image_pubs, map_image_msgs(
-                    table.power, table.grid, table.min_power, table.max_power, stamp)):
-                pub.publish(img)
         self.stats['tables'] += 1
-        self.diagnostics.force_update()
 
     def stop_work(self) -> Optional[str]:
         """Stop the worker at its next safe point; return where the node was."""

@@ -28,7 +28,7 @@ from pathlib import Path
 import time
 from typing import Any, Dict, List, Mapping, Optional
 
-from pbf_core import jobfile, meltpool
+from pbf_core import imaging, jobfile, meltpool
 from pbf_core.voxelize import job_accumulator, LayerAccumulator, save_layer_npz
 from pbf_interfaces.msg import LayerDone, LayerJob, MeltPoolFrame, VoxelMap
 from pbf_tools import diagnostics, qos
@@ -99,6 +99,7 @@ class Voxelizer(Node):
         self.pub = self.create_publisher(VoxelMap, 'pbf/voxel_map', qos.LATCHED_QOS)
         self.image_pubs = None
         if v['map_images']:
+            imaging.colour_table()   # loaded now, not at the first layer's end
             self.image_pubs = (
                 self.create_publisher(Image, 'pbf/voxel_map/image', qos.LATCHED_QOS),
                 self.create_publisher(Image, 'pbf/voxel_map/preview', qos.LATCHED_QOS))
