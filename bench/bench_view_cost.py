@@ -6,18 +6,20 @@ Each round starts a voxelizer and a sim plant node (``ros2 run``) on a ROS domai
 own, either with everything a viewer gets turned off (``image_rate:=0``,
 ``map_images:=false``, ``live_period:=0``, ``diagnostic_period:=0``, no view) or with the
 defaults and a ``pbf view`` process serving the build. Rounds alternate off, on, off, on, so
-that a drift of the shared machine hits both alike. In each round:
+that a drift of the shared machine hits both alike; each figure is the median of its three
+rounds. In each round:
 
 * this process publishes the prism's layers 0-2 as the bridge would and waits for their
   maps; the plant's real-time factor is the layers' scan time over its simulation plus
-  publishing time (from its log), so the image topic's cost is in it;
-* the plant is stopped and two of the half ellipsoid's largest layers are sent to the
+  publishing time (from its log), so the image topic's cost is in it, and its CPU seconds
+  per 1,000 frames (from /proc) are the same cost without the other processes' load;
+* the plant is stopped and two large layers of the half ellipsoid (3, 4) are sent to the
   voxelizer as one burst each (prebuilt frames, as fast as DDS takes them): its capacity
   in frames per second, zero loss required, and its CPU seconds per 1,000 frames.
 
-Printed: ``view_on_plant_rtf``, ``view_on_voxelizer_fps`` and
-``view_on_voxelizer_cpu_per_1000_frames``, each with the off rounds' mean as its baseline and
-``ratio`` = on / off.
+Printed: ``view_on_plant_rtf``, ``view_on_plant_cpu_per_1000_frames``,
+``view_on_voxelizer_fps`` and ``view_on_voxelizer_cpu_per_1000_frames``, each with the off
+rounds' median as its baseline and ``ratio`` = on / off.
 """
 
 import re
@@ -30,6 +32,11 @@ import numpy as np
 OFF = {'voxelizer': ['map_images:=false', 'live_period:=0.0', 'diagnostic_period:=0.0'],
        'sim_plant': ['image_rate:=0.0', 'diagnostic_period:=0.0']}
 PLANT = ['mesh_size:=0.2', 'window_layers:=4', 'wait_for_subscribers:=1']
+ROUNDS = 3
+"""Pairs of rounds (off, on); each figure is the median of its rounds."""
+BURST_LAYERS = (3, 4)
+"""Half-ellipsoid layers of the burst (near its largest, and not the prism's 0-2, which the
+voxelizer has published by then and would ignore)."""
 LOG_LINE = re.compile(r'layer (\d+): \d+ frames, scan ([\d.]+) s, thermal ([\d.]+) s, '
                       r'render ([\d.]+) s, publish ([\d.]+) s')
 
@@ -83,6 +90,7 @@ def one_round(on: bool, rng) -> dict:
                    60, 'nodes did not start')
         prism = make_part('prism', layer_thickness=0.04)
         prism_grid = part_grid(prism, 0.5, 1.0)
+        plant_cpu0 = cpu_seconds(plant.popen.pid)
         for layer in range(3):
             send_job(prism, prism_grid, layer)
             spin_until(lambda: layer in maps, 120, f'no map of prism layer {layer}')
@@ -90,12 +98,13 @@ def one_round(on: bool, rng) -> dict:
         rows = [tuple(map(float, m.groups()[1:])) for m in LOG_LINE.finditer(log)]
         scan_s = sum(r[0] for r in rows)
         busy_s = sum(r[1] + r[2] + r[3] for r in rows)
+        plant_cpu = cpu_seconds(plant.popen.pid) - plant_cpu0
+        plant_frames = sum(maps[layer].samples_expected for layer in range(3))
         group.stop_one(plant)
         part = half_ellipsoid()
         grid = part_grid(part, 0.5, 1.0)
-        big = part.largest_layer()
         frames_total, busy, cpu = 0, 0.0, 0.0
-        for layer in (big, big - 1):
+        for layer in BURST_LAYERS:
             plan, sha = send_job(part, grid, layer)
             frames = [serialize_message(frame_msg(
                 layer, k, (rng.random((64, 64)) * 120).astype(np.uint8)))
@@ -116,8 +125,8 @@ def one_round(on: bool, rng) -> dict:
             if m.samples_received != m.samples_expected:
                 raise SystemExit(f'bench_view_cost: layer {layer} lost frames')
             frames_total += plan.num_samples
-        return {'rtf': scan_s / busy_s, 'fps': frames_total / busy,
-                'cpu_per_1000': cpu / frames_total * 1000}
+        return {'rtf': scan_s / busy_s, 'plant_cpu_per_1000': plant_cpu / plant_frames * 1000,
+                'fps': frames_total / busy, 'cpu_per_1000': cpu / frames_total * 1000}
     finally:
         peer.close()
 
@@ -125,18 +134,19 @@ def one_round(on: bool, rng) -> dict:
 def main() -> None:
     rng = np.random.default_rng(0)
     runs = {False: [], True: []}
-    for on in (False, True, False, True):
+    for on in (False, True) * ROUNDS:
         runs[on].append(one_round(on, rng))
         print(f'# round viewer {"on" if on else "off"}: {runs[on][-1]}', file=sys.stderr)
 
-    def mean(on, key):
-        return float(np.mean([r[key] for r in runs[on]]))
+    def median(on, key):
+        return float(np.median([r[key] for r in runs[on]]))
 
-    for key, name, unit, digits in (('rtf', 'view_on_plant_rtf', 'x real time', 3),
-                                    ('fps', 'view_on_voxelizer_fps', 'frames/s', 0),
-                                    ('cpu_per_1000', 'view_on_voxelizer_cpu_per_1000_frames',
-                                     's', 4)):
-        on, off = mean(True, key), mean(False, key)
+    for key, name, unit, digits in (
+            ('rtf', 'view_on_plant_rtf', 'x real time', 3),
+            ('plant_cpu_per_1000', 'view_on_plant_cpu_per_1000_frames', 's', 4),
+            ('fps', 'view_on_voxelizer_fps', 'frames/s', 0),
+            ('cpu_per_1000', 'view_on_voxelizer_cpu_per_1000_frames', 's', 4)):
+        on, off = median(True, key), median(False, key)
         emit(name, round(on, digits), unit, round(off, digits), round(on / off, 3))
 
 
