@@ -193,3 +193,16 @@ def test_turning_the_images_off_removes_their_topics(monkeypatch, tmp_path):
         assert not {'/' + t for t in IMAGE_TOPICS} & topics
     assert '/diagnostics' not in names[0] and '/pbf/melt_pool' in names[0]
     assert '/diagnostics' in names[1] and '/diagnostics' in names[2]
+
+
+def test_silc_reports_the_model_laws_scales(monkeypatch, tmp_path):
+    with private_domain(monkeypatch) as lock, closing(Harness(lock.domain_id)) as h:
+        silc = h.node(SilcNode, state_dir=str(tmp_path / 's'), law='model')
+        status = {s.name: s for s in silc.diagnostics.statuses()}['silc: controller']
+        silc.controller.state.law.k_own = 0.42
+        learned = {s.name: s for s in silc.diagnostics.statuses()}['silc: controller']
+    kv = values(status)
+    assert kv['law'].startswith('model-based')
+    assert kv['model k_own [px/W]'] == kv['model k_carried [px per model unit]'] == \
+        'not yet learned'
+    assert values(learned)['model k_own [px/W]'] == '0.42'

@@ -97,6 +97,11 @@ PARAMS = (
 )
 
 
+LAW_NAMES = {'p': 'P-type, u + gamma (y_d - y)',
+             'model': 'model-based, scales k_own / k_carried learned from the maps'}
+"""How /diagnostics names each law of :data:`pbf_core.silc.LAWS`."""
+
+
 def silc_config(v: Mapping[str, Any]) -> SilcConfig:
     """Return the controller configuration of the values of PARAMS."""
     return SilcConfig(
@@ -161,7 +166,7 @@ class SilcNode(Node):
         st = self.stats
         state = self.controller.state
         c = self.config
-        law = getattr(c, 'law', 'p')
+        law = c.law
         ref = state.reference
         if state.last_layer is None or state.last_layer < 0:
             stat.summary(diagnostics.OK, f'waiting for the first map (control from layer '
@@ -176,7 +181,14 @@ class SilcNode(Node):
         if st['rejected']:
             stat.merge_summary(diagnostics.WARN, f"{st['rejected']} map(s) rejected, the last: "
                                f"{st['last_rejection']}")
-        stat.add('law', {'p': 'P-type, u + gamma (y_d - y)'}.get(law, law))
+        stat.add('law', LAW_NAMES.get(law, law))
+        if law == 'model':
+            learned = state.law
+            for key, unit in (('k_own', 'px/W'), ('k_carried', 'px per model unit'),
+                              ('offset', 'px')):
+                value = getattr(learned, key)
+                stat.add(f'model {key} [{unit}]', 'not yet learned' if value is None else value)
+            stat.add('model updates', learned.updates)
         stat.add('gamma [W/px]', c.gamma)
         stat.add('reference y_d [px]', 'not yet known' if ref is None else ref)
         stat.add('control start layer', c.start_layer)
