@@ -2,7 +2,7 @@
 # SPDX-License-Identifier: Apache-2.0
 """Watching a running demo as a ROS user does: /diagnostics, the topic list, Foxglove.
 
-One ``pbf demo --view`` (fast plant, 4 layers, SILC from layer 2) is watched for the whole
+One ``pbf demo --view`` (fast plant, 10 layers, SILC from layer 2) is watched for the whole
 module: a ROS node on its domain reads /diagnostics and the image topics, ``ros2 topic list
 -t`` runs mid-build, and a WebSocket client (subprotocol ``foxglove.sdk.v1``) subscribes to
 the live view's voxel-map channel. The Grid messages are decoded with a protobuf reader of
@@ -32,7 +32,7 @@ pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
 ROOT = Path(__file__).resolve().parents[1]
 FAST = {'sim_plant': {'mesh_size': 0.2, 'window_layers': 4}}
-LAYERS = 4
+LAYERS = 10
 DEMO_TIMEOUT = 400.0
 NEW_TOPICS = {
     '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray',
@@ -317,6 +317,8 @@ def test_images_during_the_demo_are_the_frames_maps_and_tables(watched):
 
 
 def test_topic_list_names_the_new_topics_with_their_types(watched):
+    # it ran from layer 0's progress line on; the nodes were still up when it printed
+    assert '/pbf/job [pbf_interfaces/msg/LayerJob]' in watched['listing'], watched['stdout']
     listed = dict(re.findall(r'^(\S+) \[(\S+)\]$', watched['listing'], re.M))
     for topic, kind in NEW_TOPICS.items():
         assert listed.get(topic) == kind, watched['listing']

@@ -206,3 +206,35 @@ def test_silc_reports_the_model_laws_scales(monkeypatch, tmp_path):
     assert kv['model k_own [px/W]'] == kv['model k_carried [px per model unit]'] == \
         'not yet learned'
     assert values(learned)['model k_own [px/W]'] == '0.42'
+
+
+def test_frames_that_stop_mid_layer_are_an_error_with_what_to_check(monkeypatch, tmp_path):
+    import time
+
+    from pbf_tools.conversions import frame_msg
+    plan = plan_layer(PART, 0, SCAN, GRID)
+    job = jobfile.build_job(plan, np.full(GRID.num_voxels, 250.0), lookup='forward',
+                            nominal_power=250.0, min_power=150.0, max_power=350.0)
+    path = tmp_path / 'scan_0.xml'
+    msg = LayerJob(layer=0, job_path=str(path), sha256=jobfile.save_job(job, path),
+                   num_samples=plan.num_samples, sample_rate=SCAN.sample_rate,
+                   grid=grid_to_msg(GRID))
+    with private_domain(monkeypatch) as lock, closing(Harness(lock.domain_id)) as h:
+        vox = h.node(Voxelizer, output_dir=str(tmp_path / 'layers'), stall_timeout=0.2)
+        frames = h.peer.create_publisher(MeltPoolFrame, 'pbf/melt_pool', qos.STREAM_QOS)
+        h.job_pub.publish(msg)
+        assert h.spin_until(lambda: 0 in vox.layers and frames.get_subscription_count(), 20.0)
+
+        def layer_status():
+            return {s.name: s for s in vox.diagnostics.statuses()}['voxelizer: layer']
+        image = np.zeros((64, 64), np.uint8)
+        for k in range(50):
+            frames.publish(frame_msg(0, k, image))
+        assert h.spin_until(lambda: vox.layers[0].samples_received == 50, 10.0)
+        assert layer_status().level == DiagnosticStatus.OK
+        stopped = time.monotonic()
+        assert h.spin_until(lambda: layer_status().level == DiagnosticStatus.ERROR, 5.0)
+        assert time.monotonic() - stopped >= 0.2
+        text = layer_status().message
+    assert text.startswith('frames of layer 0 stopped') and f'at 50 of {plan.num_samples}' in text
+    assert 'check that the camera (or plant) is running' in text

@@ -292,9 +292,11 @@ def test_grace_period_publishes_without_all_frames(make, tmp_path):
     h.job(lay)
     keep = np.zeros(lay.n, bool)
     keep[:lay.n // 3] = True                       # the plant stopped a third of the way
+    # The frames are all taken before the LayerDone starts the grace period, so the map
+    # holds exactly them however slowly a loaded machine delivers them.
+    h.frames(lay.frame(k) for k in np.flatnonzero(keep))
     t0 = time.monotonic()
     h.done(lay, sent=int(keep.sum()))
-    h.frames(lay.frame(k) for k in np.flatnonzero(keep))
     msg = h.voxel_map(1, timeout=10.0)
     assert time.monotonic() - t0 >= 0.45
     y_s, c = lay.expected(keep)
