@@ -40,26 +40,19 @@ LATCHED_QOS = QoSProfile(
 
 #: Image streams (``/pbf/melt_pool/image_raw``, ``camera_info``, the live voxel map): REP
 #: 2003's driver profile, the system default made explicit (keep last 10, reliable, volatile).
-IMAGE_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST,
-    depth=10,
-    reliability=ReliabilityPolicy.RELIABLE,
-    durability=DurabilityPolicy.VOLATILE)
+IMAGE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                       reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.VOLATILE)
 
 #: Subscriptions to image streams: REP 2003's consumer profile (``qos_profile_sensor_data``:
 #: best effort, keep last 5), so a slow viewer never holds the publisher back.
-IMAGE_SUB_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST,
-    depth=5,
-    reliability=ReliabilityPolicy.BEST_EFFORT,
-    durability=DurabilityPolicy.VOLATILE)
+IMAGE_SUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5,
+                           reliability=ReliabilityPolicy.BEST_EFFORT,
+                           durability=DurabilityPolicy.VOLATILE)
 
-#: ``/diagnostics`` (diagnostic_msgs/DiagnosticArray, ~1 Hz from every node).
-DIAGNOSTICS_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST,
-    depth=10,
-    reliability=ReliabilityPolicy.RELIABLE,
-    durability=DurabilityPolicy.VOLATILE)
+#: ``/diagnostics`` (diagnostic_msgs/DiagnosticArray, ~1 Hz from every node): the system
+#: default too, as diagnostic_updater publishes it.
+DIAGNOSTICS_QOS = IMAGE_QOS
 
 #: Longest wait [s] of :func:`publish_acked` for every matched reader to acknowledge.
 ACK_TIMEOUT = 5.0
@@ -125,11 +118,9 @@ LATCHED_SUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                              reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
-#: ``ros2 topic echo`` / ``hz`` base profile (ros2cli's ``sensor_data`` default, depth 5);
-#: reliability and durability are then adapted to the publishers found.
-ECHO_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5,
-                      reliability=ReliabilityPolicy.BEST_EFFORT,
-                      durability=DurabilityPolicy.VOLATILE)
+#: ``ros2 topic echo`` / ``hz`` base profile (ros2cli's ``sensor_data`` default, depth 5,
+#: as the image readers'); reliability and durability are then adapted to the publishers.
+ECHO_QOS = IMAGE_SUB_QOS
 
 #: ``ros2 bag record`` base profile: KEEP_ALL so a lagging recorder loses nothing;
 #: reliability and durability are adapted to the publishers found.
