@@ -13,6 +13,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/LayerDone.msg"
   "msg/VoxelMap.msg"
   "msg/PowerTable.msg"
+  "msg/FrameRequest.msg"
   DEPENDENCIES std_msgs sensor_msgs
 )
 

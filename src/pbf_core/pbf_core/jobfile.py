@@ -527,33 +527,42 @@ def atomic_write(path: Union[str, os.PathLike], data: bytes, chunk_size: int = 1
     return hashlib.sha256(data).hexdigest()
 
 
-def read_job_bytes(path: Union[str, os.PathLike], sha256: str, require_sha: bool = True) -> bytes:
-    """Return the bytes of a job file, checked against the SHA-256 its LayerJob names.
+def read_job_bytes(path: Union[str, os.PathLike], sha256: str, require_sha: bool = True,
+                   data: Optional[bytes] = None) -> bytes:
+    """Return the bytes of a job, checked against the SHA-256 its LayerJob names.
 
     Parameters
     ----------
     path : path-like
-        The job file (``LayerJob.job_path``).
+        The job file (``LayerJob.job_path``), read when ``data`` is empty.
     sha256 : str
         Hex digest the LayerJob gives (``LayerJob.sha256``).
     require_sha : bool
         Whether an empty ``sha256`` is a mismatch too (else it is not checked).
+    data : bytes, optional
+        The job's bytes as the LayerJob carries them (``LayerJob.job_data``): a node on
+        another computer than the bridge cannot read ``path``. Empty or None: read ``path``.
 
     Raises
     ------
     ValueError
-        ``cannot read PATH: ...`` or ``SHA-256 of PATH is ..., the LayerJob says ...``.
+        ``cannot read PATH: ...`` or ``SHA-256 of PATH is ..., the LayerJob says ...`` (of
+        ``the job bytes of the LayerJob (NAME)`` for ``data``).
     """
-    try:
-        with open(path, 'rb') as f:
-            data = f.read()
-    except OSError as exc:
-        raise ValueError(f'cannot read {os.fspath(path)}: {exc}') from None
+    if data:
+        where = f'the job bytes of the LayerJob ({os.path.basename(os.fspath(path))})'
+    else:
+        where = os.fspath(path)
+        try:
+            with open(path, 'rb') as f:
+                data = f.read()
+        except OSError as exc:
+            raise ValueError(f'cannot read {where}: {exc}') from None
     sha = hashlib.sha256(data).hexdigest()
     if (sha256 or require_sha) and sha != sha256:
-        raise ValueError(f'SHA-256 of {os.fspath(path)} is {sha}, the LayerJob says '
+        raise ValueError(f'SHA-256 of {where} is {sha}, the LayerJob says '
                          f'{sha256 or "(empty)"}')
-    return data
+    return bytes(data)
 
 
 def save_job(job: ScanJob, path: Union[str, os.PathLike]) -> str:
@@ -843,7 +852,8 @@ def read_job(source: Union[str, os.PathLike, bytes], strict: bool = True,
     try:
         root = etree.fromstring(data, _parser())
     except etree.XMLSyntaxError as exc:
-        raise JobFileError([Problem('error', 'xml', exc.lineno, f'not well-formed XML: {exc}')],
+        text = ' '.join(str(exc).split())     # libxml2 puts line breaks in some messages
+        raise JobFileError([Problem('error', 'xml', exc.lineno, f'not well-formed XML: {text}')],
                            name) from None
     if root.tag != 'Layer':
         raise JobFileError([Problem('error', str(root.tag), root.sourceline,

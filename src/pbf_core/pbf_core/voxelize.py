@@ -39,7 +39,9 @@ Out-of-order policy: an out-of-order frame is *rejected* even when its sample
 was never seen (it is counted and reported, never averaged in). On the reliable,
 keep-all ``/pbf/melt_pool`` topic frames of one publisher arrive in order, so an
 out-of-order frame means a second or replayed source whose data cannot be trusted;
-its sample stays missing.
+its sample stays missing. The exception is a frame asked for again
+(:meth:`LayerAccumulator.expect_again`: the source sends the missing ones once more),
+which is accepted in any order.
 """
 
 import array
@@ -155,7 +157,8 @@ class LayerResult:
     grid : VoxelGrid or None
         The voxel grid, if known.
     registration : str
-        ``'sample'`` or ``'xy'``.
+        ``'sample'`` or ``'xy'``; ``'received'`` for a map kept from its VoxelMap message on
+        a host without the voxelizer (``y_t`` empty).
     threshold : int
         Melt-pool threshold used.
     """
@@ -394,6 +397,7 @@ class LayerAccumulator:
         self._frame_bytes = h * w
         self._y_t = np.full(self.num_samples, np.nan)
         self._seen = bytearray(self.num_samples)
+        self._again = bytearray(self.num_samples)
         self._max_seen = -1
         self._received = 0
         self._batch_size = int(batch_size)
@@ -498,7 +502,7 @@ class LayerAccumulator:
         sample = int(sample)
         if self._seen[sample]:
             return self._reject('duplicate')
-        if sample < self._max_seen:
+        if sample < self._max_seen and not self._again[sample]:
             return self._reject('out_of_order')
         i = self._batch_n
         if data is None:
@@ -510,7 +514,7 @@ class LayerAccumulator:
         self._batch_samples[i] = sample
         self._batch_n = i + 1
         self._seen[sample] = 1
-        self._max_seen = sample
+        self._max_seen = max(sample, self._max_seen)
         self._received += 1
         if self.registration == 'xy':
             v = self._voxel_of(x, y)
@@ -582,6 +586,20 @@ class LayerAccumulator:
                 self._y_t[s] = v
                 accepted += 1
         return accepted
+
+    def missing(self) -> np.ndarray:
+        """Return the samples not accepted so far (int64, ascending)."""
+        seen = np.frombuffer(bytes(self._seen), dtype=np.uint8)
+        return np.flatnonzero(seen == 0).astype(np.int64)
+
+    def expect_again(self, samples: Sequence[int]) -> None:
+        """Accept ``samples`` later in any order: their source was asked to send them again.
+
+        Out-of-range samples are ignored; a sample already accepted stays a duplicate.
+        """
+        for s in np.asarray(samples, dtype=np.int64).ravel().tolist():
+            if 0 <= s < self.num_samples:
+                self._again[s] = 1
 
     # -- layer end
 

@@ -7,3 +7,5 @@ string sha256            # hex SHA-256 of the job file's bytes
 uint32 num_samples       # camera samples (frames) the job yields, N_t
 float32 sample_rate      # [Hz] camera sample rate the job was planned for
 VoxelGrid grid           # the part's fixed voxel grid
+uint8[] job_data         # the job file's bytes (its SHA-256 is sha256), so that a node on another
+                         # computer needs no access to job_path; empty: read job_path

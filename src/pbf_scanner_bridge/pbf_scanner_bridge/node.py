@@ -3,7 +3,18 @@
 For every layer it plans the scan (:func:`pbf_core.scanpath.plan_layer`), turns the power
 table into per-segment powers with the chosen look-up (:func:`pbf_core.jobfile.build_job`),
 writes ``scan_<layer>.xml`` and ``scan_<layer>.rtc5`` atomically into ``job_dir`` and
-publishes a LayerJob with the file's SHA-256.
+publishes a LayerJob with the file's SHA-256 and its bytes (``job_data``: a plant, camera or
+voxelizer on another computer reads those, not the file).
+
+Restart: after each job the node writes ``bridge_state.json`` (the layer, the job's SHA-256
+and the last good powers) atomically into ``job_dir``. A node started on a ``job_dir`` that
+holds one resumes there: it publishes the last job again from its file (checked against the
+recorded SHA-256) and waits for the next layer's table. A resumed node never writes a job
+file twice: one that exists is kept if it holds the bytes the node computed (a crash after
+the file, before the state) and stops the node with an error if not. A node started without
+a state owns its ``job_dir`` and replaces the files of earlier builds. A job it cannot write
+(a full disk) is not published: the node stops with one error line
+(:class:`pbf_tools.noderun.FatalError`), so no layer runs without its job file.
 
 Safety: the job of layer l is written with the table for layer l when a valid one arrives;
 with the last good powers (nominal before any table) when the table is missing (open-loop
@@ -15,6 +26,8 @@ No power outside ``[min_power, max_power]`` is ever written, and the reason for 
 substitution is logged.
 """
 
+import hashlib
+import json
 from pathlib import Path
 from typing import Any, Dict, Mapping, Optional, Tuple
 
@@ -27,7 +40,7 @@ from pbf_core.silc import grids_match, safe_table
 from pbf_interfaces.msg import LayerDone, LayerJob, PowerTable
 from pbf_tools import diagnostics, qos
 from pbf_tools.conversions import float32_field, grid_from_msg, grid_to_msg
-from pbf_tools.noderun import run_node
+from pbf_tools.noderun import FatalError, run_node
 from pbf_tools.params import declare, Param
 from rclpy.node import Node
 
@@ -70,9 +83,13 @@ PARAMS = (
     Param('wait_timeout', 30.0, 'longest wait for those subscribers [s]', 0.0, 3600.0),
     Param('table_timeout', 30.0, 'seconds after a LayerDone to wait for the next table before '
           'writing the job with the last good powers (0 = wait forever)', 0.0, 86400.0),
-    Param('job_dir', 'jobs', 'folder of the written job files', read_only=True),
+    Param('job_dir', 'jobs', 'folder of the written job files (and bridge_state.json, from '
+          'which a restarted node resumes)', read_only=True),
     diagnostics.PERIOD_PARAM,
 )
+
+STATE_FILE = 'bridge_state.json'
+"""The node's state in ``job_dir``: last job written (layer, SHA-256) and the last good powers."""
 
 
 def bridge_setup(v: Mapping[str, Any]) -> Tuple[Part, ScanParams, VoxelGrid, int]:
@@ -127,15 +144,57 @@ class ScannerBridge(Node):
                       'powers_replaced': 0, 'changes_limited': 0, 'last_why': ''}
         self.diagnostics = diagnostics.Updater(self, 'none', v['diagnostic_period'])
         self.diagnostics.add('jobs', self._jobs_status)
+        # Before any callback runs (they run once the node spins): a resumed node must not
+        # take the next table for an early one.
+        self.resumed = resumed = self.resume()
         self.get_logger().info(
             f'{self.part.name}: layers {v["first_layer"]}..{self.end_layer - 1}, grid '
             f'{self.grid.nx} x {self.grid.ny} voxels of {self.grid.voxel_size} mm, jobs in '
             f'{self.job_dir}')
+        if resumed:
+            return
         # The first job waits (bounded, without blocking the executor) for its listeners: a
         # recorder sees a new publisher only after discovery, and the job topic keeps one
         # message, so a fast loop could otherwise replace job 0 before it is recorded.
         self._start_deadline = self.get_clock().now().nanoseconds + int(v['wait_timeout'] * 1e9)
         self._start_timer = self.create_timer(0.05, self.start)
+
+    def resume(self) -> bool:
+        """Resume from ``job_dir/bridge_state.json`` if there is one; return True if so.
+
+        The last job is published again from its file; the next job is the layer after it.
+        A state or job file that cannot be used is a ValueError (a one-line start-up error).
+        """
+        path = self.job_dir / STATE_FILE
+        if not path.exists():
+            return False
+        try:
+            state = json.loads(path.read_text())
+            layer, sha = int(state['layer']), str(state['sha256'])
+            last_good = np.asarray(state['last_good'], dtype=np.float64)
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise ValueError(f'cannot resume from {path}: {exc}') from None
+        if last_good.shape != (self.grid.num_voxels,) or not np.all(np.isfinite(last_good)):
+            raise ValueError(f'cannot resume from {path}: its powers do not fit the grid of '
+                             f'{self.grid.num_voxels} voxels')
+        xml = self.job_dir / f'scan_{layer}.xml'
+        try:
+            data = xml.read_bytes()
+        except OSError as exc:
+            raise ValueError(f'cannot resume from {path}: {exc}') from None
+        if hashlib.sha256(data).hexdigest() != sha:
+            raise ValueError(f'cannot resume from {path}: {xml} is not the job it recorded '
+                             '(SHA-256 differs)')
+        self.last_good = last_good
+        self.next_layer = layer + 1
+        plan = plan_layer(self.part, layer, self.scan, self.grid)
+        self.publish_job(layer, xml, data, sha, plan.num_samples)
+        self.get_logger().info(
+            f'resumed from {path}: layer {layer}: {xml.name} published again (unchanged); '
+            f'next job layer {self.next_layer}')
+        if self.next_layer < self.end_layer:
+            self._plan = plan_layer(self.part, self.next_layer, self.scan, self.grid)
+        return True
 
     def start(self) -> None:
         """Write the first job once enough subscribers listen (or the wait timed out)."""
@@ -254,20 +313,15 @@ class ScannerBridge(Node):
         layer = self.next_layer
         plan = self.plan(layer)
         job = jobfile.build_job(plan, self.last_good, **job_options(v))
+        data = jobfile.render_job(job)
         xml = self.job_dir / f'scan_{layer}.xml'
-        # The RTC5 list first, the SCAN XML (the file the LayerJob names) last: a crash in
-        # between leaves a new list beside the old job, never a new job beside an old list.
-        rtc5.write_rtc5(job, self.job_dir / f'scan_{layer}.rtc5')
-        sha = jobfile.save_job(job, xml)
-        msg = LayerJob(layer=layer, job_path=str(xml), sha256=sha,
-                       num_samples=plan.num_samples, sample_rate=float(v['sample_rate']),
-                       grid=grid_to_msg(self.grid))
-        msg.header.stamp = self.get_clock().now().to_msg()
-        msg.header.frame_id = 'build_plate'
-        qos.publish_acked(self.pub, msg, self.get_logger())
+        sha = hashlib.sha256(data).hexdigest()
+        written = self.write_files(layer, job, xml, data)
+        self.publish_job(layer, xml, data, sha, plan.num_samples)
         self.get_logger().info(
-            f'layer {layer}: {xml.name} ({plan.num_samples} samples, powers '
-            f'{self.last_good.min():.1f}..{self.last_good.max():.1f} W; {why})')
+            f'layer {layer}: {xml.name} {"written" if written else "published again"} '
+            f'({plan.num_samples} samples, powers {self.last_good.min():.1f}..'
+            f'{self.last_good.max():.1f} W; {why})')
         self.next_layer += 1
         self.stats['jobs'] += 1
         self.stats['last_why'] = f'layer {layer}: {why}'
@@ -276,6 +330,45 @@ class ScannerBridge(Node):
             self._plan = plan_layer(self.part, self.next_layer, self.scan, self.grid)
         else:
             self.get_logger().info(f'all {self.end_layer} layers written')
+
+    def write_files(self, layer: int, job: jobfile.ScanJob, xml: Path, data: bytes) -> bool:
+        """Write a layer's RTC5 list, SCAN XML and the node's state; False if already there.
+
+        The RTC5 list first, the SCAN XML (the file the LayerJob names) next, the state last:
+        a crash in between leaves a new list beside the old job, never a new job beside an old
+        list, and a job file whose state was not yet written is found again, identical, by the
+        restarted node (which then writes nothing). Raises FatalError when a file cannot be
+        written, or when a resumed node finds a job file that holds other bytes.
+        """
+        state = {'layer': layer, 'sha256': hashlib.sha256(data).hexdigest(),
+                 'last_good': [float(p) for p in self.last_good]}
+        try:
+            old = xml.read_bytes() if xml.exists() else None
+            if old is not None and old != data and self.resumed:
+                raise FatalError(
+                    f'layer {layer}: {xml} exists with other content (SHA-256 '
+                    f'{hashlib.sha256(old).hexdigest()[:12]}, this job '
+                    f'{state["sha256"][:12]}): kept, no job published; the build stops')
+            if old != data:
+                rtc5.write_rtc5(job, self.job_dir / f'scan_{layer}.rtc5')
+                jobfile.atomic_write(xml, data)
+            jobfile.atomic_write(self.job_dir / STATE_FILE, json.dumps(state).encode())
+        except OSError as exc:
+            raise FatalError(f'layer {layer}: cannot write its job files in {self.job_dir}: '
+                             f'{exc.strerror or exc}; no job published, the build stops '
+                             '(the files written before are intact)') from None
+        return old != data
+
+    def publish_job(self, layer: int, xml: Path, data: bytes, sha: str,
+                    num_samples: int) -> None:
+        """Publish the LayerJob of a written job file, its bytes with it (acknowledged)."""
+        msg = LayerJob(layer=layer, job_path=str(xml), sha256=sha, num_samples=num_samples,
+                       sample_rate=float(self.values['sample_rate']),
+                       grid=grid_to_msg(self.grid))
+        msg.job_data = data
+        msg.header.stamp = self.get_clock().now().to_msg()
+        msg.header.frame_id = 'build_plate'
+        qos.publish_acked(self.pub, msg, self.get_logger())
 
     def stop_work(self) -> Optional[str]:
         """Return where the build is (the node has no long work: a job is written at once)."""

@@ -23,6 +23,7 @@ from pbf_interfaces.msg import LayerDone, LayerJob, PowerTable
 from pbf_scanner_bridge.node import ScannerBridge
 from pbf_tools import qos
 from pbf_tools.conversions import power_table_msg, to_float32_array
+from pbf_tools.noderun import FatalError
 from pbf_tools.testing import LogRecorder, private_domain, record_log, RosHarness
 import pytest
 
@@ -257,9 +258,10 @@ def test_crash_while_writing_keeps_old_file(ros, tmp_path, monkeypatch, where):
     with monkeypatch.context() as m:
         m.setattr(os, where, _fail_write(os.write) if where == 'write' else _fail)
         ros.table_pub.publish(table_msg(bridge, 1, np.full(n, 270.0)))
-        with pytest.raises(Boom):
+        with pytest.raises(FatalError, match='layer 1: cannot write its job files in .*: '
+                           '(disk gone mid-write|crash); no job published, the build stops'):
             ros.spin_until(lambda: False, timeout=20.0)
-    # The node died while writing: the old file is intact, no temporary file is left, and
+    # The node stops while writing: the old file is intact, no temporary file is left, and
     # no LayerJob went out for a file that was not written.
     assert xml.read_bytes() == old
     assert sorted(p.name for p in tmp_path.iterdir()) == before
@@ -289,3 +291,55 @@ def test_first_job_goes_out_after_the_wait_times_out(ros, tmp_path):
     _, log = start_bridge(ros, tmp_path, wait_for_subscribers=5, wait_timeout=0.5)
     assert ros.job(0).layer == 0
     assert log.find('warning', 'only 1 of 5 job subscribers')
+
+
+def _restart(ros: Ros, bridge: ScannerBridge, job_dir: Path, **params):
+    """Destroy ``bridge`` (as a kill would end it) and start another on the same job_dir."""
+    ros.executor.remove_node(bridge)
+    ros.nodes.remove(bridge)
+    bridge.destroy_node()
+    ros.jobs.clear()
+    return start_bridge(ros, job_dir, **params)
+
+
+def test_job_bytes_travel_with_the_layer_job(ros, tmp_path):
+    bridge, log = start_bridge(ros, tmp_path)
+    job = ros.job(0)
+    assert bytes(job.job_data) == Path(job.job_path).read_bytes()
+    assert hashlib.sha256(bytes(job.job_data)).hexdigest() == job.sha256
+
+
+def test_a_restarted_bridge_resumes_and_writes_no_job_twice(ros, tmp_path):
+    """Killed after a job, a bridge publishes that job again and writes the next one once."""
+    bridge, log = start_bridge(ros, tmp_path)
+    n = bridge.grid.num_voxels
+    ros.job(0)
+    send(ros, log, table_msg(bridge, 1, np.full(n, 270.0)), expect=lambda: bridge.next_layer == 2)
+    job1 = ros.job(1)
+    stat1 = (tmp_path / 'scan_1.xml').stat()
+    bridge, log = _restart(ros, bridge, tmp_path)
+    again = ros.job(1)
+    assert (again.sha256, bytes(again.job_data)) == (job1.sha256, bytes(job1.job_data))
+    assert bridge.next_layer == 2 and not any(j.layer == 0 for j in ros.jobs)
+    np.testing.assert_array_equal(bridge.last_good, 270.0)   # max_change from the resumed table
+    send(ros, log, table_msg(bridge, 2, np.full(n, 310.0)), expect=lambda: bridge.next_layer == 3)
+    assert np.all(mark_powers(read_back(ros.job(2))[0]) == 295.0)
+    assert (tmp_path / 'scan_1.xml').stat().st_ino == stat1.st_ino      # never rewritten
+    # Killed after the job file of layer 3 but before its state: the restarted node computes
+    # the same job from the same table and finds it written; it publishes it, writes nothing.
+    state = (tmp_path / 'bridge_state.json').read_bytes()
+    send(ros, log, table_msg(bridge, 3, np.full(n, 310.0)), expect=lambda: bridge.next_layer == 4)
+    stat3 = (tmp_path / 'scan_3.xml').stat()
+    (tmp_path / 'bridge_state.json').write_bytes(state)
+    bridge, log = _restart(ros, bridge, tmp_path)
+    assert bridge.next_layer == 3
+    send(ros, log, table_msg(bridge, 3, np.full(n, 310.0)), expect=lambda: bridge.next_layer == 4)
+    assert log.find('info', 'layer 3: scan_3.xml published again')
+    assert (tmp_path / 'scan_3.xml').stat().st_ino == stat3.st_ino
+    # A job file with other bytes than the resumed node computes is kept, and the node stops.
+    (tmp_path / 'bridge_state.json').write_bytes(state)
+    bridge, log = _restart(ros, bridge, tmp_path)
+    ros.table_pub.publish(table_msg(bridge, 3, np.full(n, 300.0)))
+    with pytest.raises(FatalError, match='layer 3: .*scan_3.xml exists with other content'):
+        ros.spin_until(lambda: False, timeout=20.0)
+    assert (tmp_path / 'scan_3.xml').stat().st_ino == stat3.st_ino

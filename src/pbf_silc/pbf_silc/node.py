@@ -11,7 +11,8 @@ the node's worker thread (:class:`pbf_tools.worker.Worker`), so that its paramet
 answer during it. The map callback takes the live gain and the table's stamp before it
 hands the update over: a parameter change stamped before a table was in effect for it, as
 ``pbf replay`` assumes. A stop during an update publishes nothing of it and saves no state:
-the restarted node learns from the same (latched) map again.
+the restarted node learns from the same (latched) map again. A state that cannot be saved
+(a full disk) stops the node with one error line and publishes no table.
 
 Each published table also goes out as ``/pbf/power_table/image`` (32FC1, W) and
 ``/pbf/power_table/preview`` (rgb8, viridis from the table's min_power to max_power), the
@@ -30,7 +31,7 @@ from pbf_core.thermal import STEEL
 from pbf_interfaces.msg import PowerTable, VoxelMap
 from pbf_tools import diagnostics, qos
 from pbf_tools.conversions import float32_field, grid_from_msg, map_image_msgs, power_table_msg
-from pbf_tools.noderun import run_node
+from pbf_tools.noderun import FatalError, run_node
 from pbf_tools.params import declare, Param
 from pbf_tools.worker import Job, Worker
 from rclpy.node import Node
@@ -252,9 +253,14 @@ class SilcNode(Node):
             return
         self.stats.update(maps=self.stats['maps'] + 1, error_rms=float(update.error_rms),
                           controlled=bool(update.controlled))
-        self.controller.save(self.state_dir)
         table = update.table
-        self.save_table(table, update.reference, config.gamma)
+        try:
+            self.controller.save(self.state_dir)
+            self.save_table(table, update.reference, config.gamma)
+        except OSError as exc:
+            raise FatalError(f'layer {layer}: cannot save the state or the table for layer '
+                             f'{table.layer}: {exc.strerror or exc}; no table published, the '
+                             'build stops (the state saved before is intact)') from None
         self.publish(table, stamp)
         if self.worker.stopping:
             return

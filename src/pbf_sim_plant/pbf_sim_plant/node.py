@@ -9,8 +9,17 @@ Every n-th frame's image also goes out on ``/pbf/melt_pool/image_raw`` (the fram
 ``sensor_msgs/Image``, same stamp and frame_id) with its ``camera_info``, ``image_rate``
 times a second of frame time (0: no such topics); the node's health is on ``/diagnostics``.
 A job it must not run (missing or corrupt file, SHA-256 mismatch, rejected by the strict
-reader, a power outside the laser's range, a layer already run) is logged with one error
-line and skipped; the node keeps serving the next job.
+reader, a power outside the laser's range) is logged with one error line and skipped; the
+node keeps serving the next job. The job's bytes come with the LayerJob (``job_data``); the
+file ``job_path`` names is read only when a message carries none.
+
+Restart and resend: with ``state_dir`` the node saves its state after each layer it
+finished (the next layer and the thermal window, atomically) and resumes from it, so a job
+of a layer it already finished, published again, is ignored, and a node killed in the
+middle of a layer runs that layer again from its job: the same frames, bit for bit, since
+a layer's noise comes from ``(seed, layer)``. The frames of the last layer run are kept, and
+a ``/pbf/frame_request`` for that layer and job (a voxelizer that lost frames) is answered by
+publishing the requested frames again.
 """
 
 from dataclasses import dataclass, replace
@@ -23,7 +32,7 @@ from pbf_core import jobfile, plant
 from pbf_core.geometry import make_part, Part, part_spec_problem
 from pbf_core.render import FrameRenderer, NoiseModel
 from pbf_core.thermal import STEEL
-from pbf_interfaces.msg import LayerDone, LayerJob, MeltPoolFrame
+from pbf_interfaces.msg import FrameRequest, LayerDone, LayerJob, MeltPoolFrame
 from pbf_tools import diagnostics, qos
 from pbf_tools.conversions import frame_msg
 from pbf_tools.frameimages import FrameImages, IMAGE_RATE_PARAM
@@ -111,9 +120,14 @@ PARAMS = (
     Param('wait_for_subscribers', 0, 'subscribers of both frames and LayerDone to wait for '
           'before running a job', 0, 100),
     Param('wait_timeout', 30.0, 'longest wait for those subscribers [s]', 0.0, 3600.0),
+    Param('state_dir', '', "folder of the node's state after each finished layer, resumed on "
+          "start ('' = none)", read_only=True),
     IMAGE_RATE_PARAM,
     diagnostics.PERIOD_PARAM,
 )
+
+STATE_FILE = 'plant_state.npz'
+"""The node's state in ``state_dir``: the next layer and the thermal window's state."""
 
 
 def _noise(level: float) -> NoiseModel:
@@ -178,7 +192,9 @@ class SimPlant(Node):
         self.part, self.config = plant_setup(v)
         self.renderer = FrameRenderer(self.config.render)
         self.state = plant.new_build(self.part, self.config)
-        self.last_result = None
+        self.state_dir = Path(v['state_dir']).expanduser() if v['state_dir'] else None
+        self.resumed_from = self.resume()
+        self.last_sent = None
         self.run_layers = set()
         self.frame_pub = self.create_publisher(MeltPoolFrame, 'pbf/melt_pool', qos.STREAM_QOS)
         self.done_pub = self.create_publisher(LayerDone, 'pbf/layer_done', qos.LATCHED_QOS)
@@ -192,6 +208,8 @@ class SimPlant(Node):
             self, f'simulated plant ({self.part.name})', v['diagnostic_period'])
         self.diagnostics.add('frames', self._frames_status)
         self.diagnostics.add('layer', self._layer_status)
+        self.create_subscription(FrameRequest, 'pbf/frame_request', self.on_frame_request,
+                                 qos.LATCHED_SUB_QOS)
         curve = v['absorptivity_curve']
         self.get_logger().info(
             f'{self.part.name}: window {self.state.shape} elements of {v["mesh_size"]} mm x '
@@ -231,15 +249,46 @@ class SimPlant(Node):
         self.stats['last_refusal'] = f'layer {layer}: {reason}'
         self.get_logger().error(f'job for layer {layer} refused: {reason}')
 
+    def resume(self) -> Optional[int]:
+        """Load the state of ``state_dir`` if there is one; return its next layer, or None.
+
+        A state that does not fit this part and window is a ValueError (start-up error).
+        """
+        path = None if self.state_dir is None else self.state_dir / STATE_FILE
+        if path is None or not path.exists():
+            return None
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                layer, x = int(z['layer']), np.array(z['x'], dtype=np.float64)
+        except (OSError, ValueError, KeyError) as exc:
+            raise ValueError(f'cannot resume from {path}: {exc}') from None
+        if x.shape != self.state.x.shape:
+            raise ValueError(f'cannot resume from {path}: its window has {x.size} elements, '
+                             f'this part and plant {self.state.x.size}')
+        self.state = replace(self.state, layer=layer, x=x)
+        self.get_logger().info(f'resumed from {path}: next layer {layer}')
+        return layer
+
+    def save_state(self) -> None:
+        """Write the state (next layer, window) to ``state_dir`` atomically (if set)."""
+        if self.state_dir is None:
+            return
+        from pbf_core.voxelize import atomic_save_npz
+        self.state_dir.mkdir(parents=True, exist_ok=True)
+        atomic_save_npz(self.state_dir / STATE_FILE, layer=np.int64(self.state.layer),
+                        x=np.asarray(self.state.x, dtype=np.float64))
+
     def load(self, msg: LayerJob) -> Optional[jobfile.ScanJob]:
-        """Return the job to run, or None with one error line."""
+        """Return the job to run, or None with one line (an error, unless already run)."""
         v = self.values
-        if msg.layer in self.run_layers:
-            self.refuse(msg.layer, 'that layer was already run')
+        if msg.layer in self.run_layers or (self.resumed_from is not None
+                                            and msg.layer < self.state.layer):
+            self.get_logger().info(f'job for layer {msg.layer} ignored: that layer was '
+                                   'already run')
             return None
         path = Path(msg.job_path)
         try:
-            data = jobfile.read_job_bytes(path, msg.sha256)
+            data = jobfile.read_job_bytes(path, msg.sha256, data=bytes(msg.job_data))
         except ValueError as exc:
             self.refuse(msg.layer, str(exc))
             return None
@@ -331,10 +380,41 @@ class SimPlant(Node):
             return
         self.run_layers.add(layer)
         progress.expected = result.num_samples
+        self.last_sent = (layer, msg.sha256, result, self.get_clock().now().nanoseconds,
+                          int(round(1e9 / msg.sample_rate)))
         if not self.publish_layer(layer, result, msg.sha256, msg.sample_rate, progress):
             return
         self.state = plant.recoat(self.state, result, config)
+        self.save_state()
         self.progress = None
+
+    def on_frame_request(self, msg: FrameRequest) -> None:
+        """Hand a request for frames of the last layer run to the worker."""
+        self.worker.submit(f'frames of layer {msg.layer} again', self.resend, msg)
+
+    def resend(self, msg: FrameRequest) -> None:
+        """Publish again the frames a FrameRequest asks for, if that layer was run last."""
+        last = self.last_sent
+        if last is None or last[0] != msg.layer or last[1] != msg.job_sha256:
+            self.get_logger().warning(
+                f'frame request for layer {msg.layer} not answered: the frames kept are '
+                + ('none' if last is None else f'those of layer {last[0]}')
+                + ('' if last is None or last[0] != msg.layer else ' of another job'))
+            return
+        layer, _, result, t0, period_ns = last
+        wanted = np.asarray(msg.samples, dtype=np.int64)
+        samples = np.arange(result.num_samples) if wanted.size == 0 else wanted[
+            (wanted >= 0) & (wanted < result.num_samples)]
+        pos = result.positions
+        stop = self.worker.stop_event
+        for k in samples.tolist():
+            if stop.is_set():
+                return
+            self.frame_pub.publish(frame_msg(
+                layer, k, result.frames[k], pos[k + 1, 0], pos[k + 1, 1], result.powers[k],
+                stamp=Time(nanoseconds=t0 + (k + 1) * period_ns).to_msg()))
+        qos.publish_acked(self.frame_pub, None, self.get_logger(), stop=stop)
+        self.get_logger().info(f'layer {layer}: {samples.size} frames sent again on request')
 
     def publish_layer(self, layer: int, result, sha: str, sample_rate: float,
                       progress: LayerProgress) -> bool:
@@ -344,8 +424,7 @@ class SimPlant(Node):
         period = 1.0 / sample_rate
         start = time.monotonic()
         pos = result.positions
-        t0 = self.get_clock().now().nanoseconds
-        period_ns = int(round(1e9 * period))
+        t0, period_ns = self.last_sent[3], self.last_sent[4]
         stop = self.worker.stop_event
         progress.phase = 'publishing'
         self.images.start_layer(sample_rate)

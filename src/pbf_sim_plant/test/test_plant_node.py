@@ -18,7 +18,7 @@ import numpy as np
 from pbf_core import jobfile
 from pbf_core.geometry import make_part
 from pbf_core.scanpath import part_grid, plan_layer, ScanParams
-from pbf_interfaces.msg import LayerDone, LayerJob, MeltPoolFrame
+from pbf_interfaces.msg import FrameRequest, LayerDone, LayerJob, MeltPoolFrame
 from pbf_sim_plant.node import SimPlant
 from pbf_tools import qos
 from pbf_tools.conversions import grid_to_msg
@@ -35,7 +35,7 @@ GRID = part_grid(PART, 0.5, 1.0)
 class Harness(RosHarness):
     """A private context with the plant and a peer that feeds jobs and counts its output."""
 
-    def __init__(self, domain_id: int) -> None:
+    def __init__(self, domain_id: int, **params) -> None:
         super().__init__(domain_id, 'plant_test_peer', spin_timeout=30.0)
         self.frames = []
         self.done = []
@@ -47,7 +47,7 @@ class Harness(RosHarness):
         self.peer.create_subscription(LayerDone, 'pbf/layer_done', self.done.append,
                                       qos.LATCHED_SUB_QOS)
         self.plant = self.node(SimPlant, mesh_size=0.2, window_layers=4,
-                               wait_for_subscribers=1, wait_timeout=10.0)
+                               wait_for_subscribers=1, wait_timeout=10.0, **params)
         self.log = record_log(self.plant)
 
     def refused(self, msg: LayerJob) -> str:
@@ -152,16 +152,61 @@ def test_bad_job_refused_then_next_job_runs(harness, tmp_path, kind):
     harness.runs(good, n)
 
 
-def test_layer_already_run_refused_then_next_job_runs(harness, tmp_path):
+def test_layer_already_run_ignored_then_next_job_runs(harness, tmp_path):
     job0, n0 = write_job(tmp_path, 0)
     harness.runs(job0, n0)
     frames = len(harness.frames)
-    line = harness.refused(job0)
-    assert line == 'job for layer 0 refused: that layer was already run'
+    harness.job_pub.publish(job0)           # a restarted bridge publishes its last job again
+    line = 'job for layer 0 ignored: that layer was already run'
+    assert harness.spin_until(lambda: harness.log.find('info', line))
     assert len(harness.frames) == frames and len(harness.done) == 1
+    assert harness.log.errors() == []
     job1, n1 = write_job(tmp_path, 1)
     harness.runs(job1, n1)
     assert harness.plant.run_layers == {0, 1}
+
+
+def test_job_bytes_of_the_message_are_run_without_the_file(harness, tmp_path):
+    """A plant on another computer than the bridge gets the job's bytes, not its file."""
+    job, n = write_job(tmp_path, 0)
+    data = Path(job.job_path).read_bytes()
+    Path(job.job_path).unlink()
+    job.job_data = data
+    harness.runs(job, n)
+    bad = job_msg(1, tmp_path / 'nowhere.xml', job.sha256, n)
+    bad.job_data = data[:-10]               # bytes that are not the job the hash names
+    assert re.search('refused: SHA-256 of the job bytes of the LayerJob', harness.refused(bad))
+
+
+def test_frames_of_the_last_layer_are_sent_again_on_request(harness, tmp_path):
+    job, n = write_job(tmp_path, 0)
+    harness.runs(job, n)
+    first = list(harness.frames)
+    pub = harness.peer.create_publisher(FrameRequest, 'pbf/frame_request', qos.LATCHED_QOS)
+    want = [3, 7, n - 1]
+    pub.publish(FrameRequest(layer=0, job_sha256=job.sha256, samples=want))
+    assert harness.spin_until(lambda: len(harness.frames) >= len(first) + len(want))
+    assert harness.frames[len(first):] == [first[k] for k in want]
+    pub.publish(FrameRequest(layer=0, job_sha256='another job', samples=[1]))
+    assert harness.spin_until(lambda: harness.log.find('warning', 'not answered'))
+    assert len(harness.frames) == len(first) + len(want)
+
+
+def test_a_restarted_plant_resumes_from_its_state(monkeypatch, tmp_path):
+    """With state_dir, a layer finished before a restart is not run again; the next one is."""
+    state = tmp_path / 'state'
+    job0, n0 = write_job(tmp_path, 0)
+    job1, n1 = write_job(tmp_path, 1)
+    with private_domain(monkeypatch) as lock:
+        with closing(Harness(lock.domain_id, state_dir=str(state))) as h:
+            h.runs(job0, n0)
+        assert (state / 'plant_state.npz').is_file()
+        with closing(Harness(lock.domain_id, state_dir=str(state))) as h:
+            assert h.plant.state.layer == 1
+            h.job_pub.publish(job0)
+            assert h.spin_until(lambda: h.log.find('info', 'job for layer 0 ignored'))
+            h.runs(job1, n1)
+            assert h.done[0].layer == 1
 
 
 def test_job_without_scanner_delays_runs_with_one_warning(harness, tmp_path):

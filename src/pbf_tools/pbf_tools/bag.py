@@ -563,13 +563,41 @@ def read_messages(
         reader.close()
 
 
+#: Fields appended to a message type after bags were recorded with it, as the number of
+#: sequence fields at its end (``LayerJob.job_data``); a record without them reads as empty.
+APPENDED_FIELDS = {'pbf_interfaces/msg/LayerJob': 1}
+
+
+def current_cdr(msgtype: str, data: bytes) -> bytes:
+    """Return a record's CDR bytes in the current definition of ``msgtype``.
+
+    A record of a type in :data:`APPENDED_FIELDS` made before its fields were appended (a
+    bag recorded then, such as ``tests/golden``) lacks them, which Fast CDR refuses to read:
+    it gets an empty sequence for each (a zero length, aligned to 4 bytes). Any other record
+    is returned as it is.
+    """
+    appended = APPENDED_FIELDS.get(msgtype)
+    if not appended:
+        return data
+    from rclpy.serialization import deserialize_message
+
+    from pbf_tools.ros2cli.common import get_message_class
+    try:
+        deserialize_message(data, get_message_class(msgtype))
+        return data
+    except Exception:  # noqa: B902 - rclpy raises RMWError, a bare RuntimeError kind
+        pad = (-(len(data) - 4)) % 4      # alignment counts from after the 4-byte header
+        return bytes(data) + b'\0' * (pad + 4 * appended)
+
+
 def deserialize(message: BagMessage) -> Any:
     """Deserialize a :class:`BagMessage` into its rclpy message object.
 
     Parameters
     ----------
     message : BagMessage
-        A message from :func:`read_messages`.
+        A message from :func:`read_messages` (of the current definition or, for the types
+        of :data:`APPENDED_FIELDS`, an earlier one: :func:`current_cdr`).
 
     Returns
     -------
@@ -579,7 +607,8 @@ def deserialize(message: BagMessage) -> Any:
     from rclpy.serialization import deserialize_message
 
     from pbf_tools.ros2cli.common import get_message_class
-    return deserialize_message(message.data, get_message_class(message.msgtype))
+    return deserialize_message(current_cdr(message.msgtype, message.data),
+                               get_message_class(message.msgtype))
 
 
 @dataclass
@@ -839,7 +868,7 @@ def play(
                     delay = start + (stamp - first_stamp) / 1e9 / rate - clock()
                     if delay > 0:
                         sleep(delay)
-                pubs[conn.topic].publish(bytes(data))
+                pubs[conn.topic].publish(current_cdr(conn.msgtype, bytes(data)))
                 result.counts[conn.topic] += 1
                 last = clock()
         except (KeyboardInterrupt, ExternalShutdownException):

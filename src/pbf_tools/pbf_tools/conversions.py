@@ -179,3 +179,19 @@ def map_image_msgs(values: np.ndarray, grid: VoxelGrid, vmin: float, vmax: float
     rows = imaging.map_rows(values, (grid.ny, grid.nx))
     return (image_msg(rows, '32FC1', stamp, frame_id),
             image_msg(imaging.colour_map(rows, vmin, vmax), 'rgb8', stamp, frame_id))
+
+
+def layer_result_from_msg(msg: VoxelMap):
+    """Return the :class:`pbf_core.voxelize.LayerResult` of a received VoxelMap.
+
+    What a host without the voxelizer keeps of a layer (``layer_<l>.npz`` through
+    :func:`pbf_core.voxelize.save_layer_npz`): the map, its counts and frame counts; the
+    per-frame features stay with the voxelizer (``y_t`` empty, registration ``'received'``).
+    """
+    from pbf_core.voxelize import LayerResult
+    return LayerResult(
+        layer=int(msg.layer), feature=msg.feature, unit=msg.unit, y_t=np.zeros(0),
+        y_s=float32_field(msg.values), counts=np.frombuffer(msg.counts, dtype=np.uint32),
+        planned=None, samples_received=int(msg.samples_received),
+        samples_expected=int(msg.samples_expected), grid=grid_from_msg(msg.grid),
+        registration='received')

@@ -13,6 +13,11 @@ A node class may define ``stop_work() -> Optional[str]``: stop its long work
 ``'layer 7 unfinished: 412 of 1255 frames sent'``, or where the build stands
 (``'layer 7: its job is published, its LayerDone not yet in'``); None: nothing. The line
 is ``stopped (SIGTERM): <that>``.
+
+A node that must not go on (a job file it cannot write on a full disk) raises
+:class:`FatalError` from a callback, or calls :func:`stop_fatal` (from a callback of the
+events executor, which logs a traceback of what a callback raises): its one-line message is
+logged as an error, the node stops as above and the process exits with :data:`FATAL_EXIT`.
 """
 
 import os
@@ -36,6 +41,18 @@ SPIN_PERIOD = 0.1
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 """Signals that stop a node cleanly."""
+
+FATAL_EXIT = 3
+"""Exit code of a node stopped by a :class:`FatalError`."""
+
+
+class FatalError(RuntimeError):
+    """A condition under which a node must stop (its message is one line for the user)."""
+
+
+def stop_fatal(node: Node, message: str) -> None:
+    """Have :func:`run_node` stop ``node`` as for a :class:`FatalError` of ``message``."""
+    node.fatal_error = message
 
 
 class StopRequest:
@@ -127,10 +144,19 @@ def run_node(name: str, make_node: Callable[[], Node], args: Optional[List[str]]
                     reason = 'supervisor gone'
                     break
             ex.spin_once(timeout_sec=SPIN_PERIOD)
+            if getattr(node, 'fatal_error', None):
+                raise FatalError(node.fatal_error)
         if stop.requested:
             reason = stop.reason()
     except ExternalShutdownException:
         pass
+    except FatalError as exc:
+        if node is not None:
+            node.get_logger().error(str(exc))
+        else:
+            print(f'{name}: {exc}', file=sys.stderr)
+        reason = 'error'
+        code = FATAL_EXIT
     except ValueError as exc:
         if node is not None:
             reason = 'error'

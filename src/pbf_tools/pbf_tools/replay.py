@@ -243,7 +243,8 @@ def _drive(bag_dir: Path, out_dir: Path, data: Dict[str, Any],
                     c.describe(where=False) for c in pending[layer]), file=out, flush=True)
             item = data['layers'][layer]
             job = item['job']
-            job.job_path = locate_job(job, bag_dir)
+            if not len(job.job_data):     # a bag recorded without the job's bytes
+                job.job_path = locate_job(job, bag_dir)
             pubs['/pbf/job'].publish(job)
             for raw in item.get('frames', []):
                 pubs['/pbf/melt_pool'].publish(raw)

@@ -15,6 +15,16 @@ and that layer's map lacked 60 voxels.
 
 Frames that arrive before their job (a replay, a race between topics) are held, up to
 ``max_pending`` frames; frames of a layer already published are counted as late and dropped.
+The job's bytes come with the LayerJob (``job_data``); ``job_path`` is read only when a
+message carries none.
+
+Lost frames and restarts: a layer still missing frames ``resend_after`` s after its
+LayerDone asks its source for them once (``/pbf/frame_request``: the sim plant sends them
+again; a camera cannot), and its grace period starts again from the request. A node started
+on an ``output_dir`` that holds maps takes those layers as done and publishes the newest map
+again (a node killed between the file and the message would otherwise leave SILC waiting);
+a node restarted in the middle of a layer gets that layer's job again (latched) and asks for
+the frames it missed at the layer's end.
 
 For viewers: each map also goes out as ``/pbf/voxel_map/image`` (32FC1, the values) and
 ``/pbf/voxel_map/preview`` (rgb8, viridis from ``preview_min`` to ``preview_max``), the plate
@@ -29,11 +39,12 @@ import time
 from typing import Any, Dict, List, Mapping, Optional
 
 from pbf_core import imaging, jobfile, meltpool
-from pbf_core.voxelize import job_accumulator, LayerAccumulator, save_layer_npz
-from pbf_interfaces.msg import LayerDone, LayerJob, MeltPoolFrame, VoxelMap
+from pbf_core.voxelize import (job_accumulator, LayerAccumulator, list_layer_npz,
+                               load_layer_npz, save_layer_npz)
+from pbf_interfaces.msg import FrameRequest, LayerDone, LayerJob, MeltPoolFrame, VoxelMap
 from pbf_tools import diagnostics, qos
 from pbf_tools.conversions import grid_from_msg, map_image_msgs, voxel_map_msg
-from pbf_tools.noderun import run_node
+from pbf_tools.noderun import run_node, stop_fatal
 from pbf_tools.params import declare, Param
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
@@ -54,6 +65,8 @@ PARAMS = (
     Param('grace_period', 5.0, 'seconds after a LayerDone to wait for missing frames (more '
           "than Fast DDS's 3 s heartbeat, which repairs a frame lost in transport)", 0.0,
           3600.0),
+    Param('resend_after', 1.0, 'seconds after a LayerDone after which a layer still missing '
+          'frames asks its source for them again (0 = never)', 0.0, 3600.0),
     Param('max_pending', 200000, 'frames held while their job has not arrived', 0, 10000000),
     Param('batch_size', 256, 'frames per vectorised feature computation', 1, 65536,
           read_only=True),
@@ -115,6 +128,11 @@ class Voxelizer(Node):
         self.diagnostics = diagnostics.Updater(self, 'none', v['diagnostic_period'])
         self.diagnostics.add('frames', self._frames_status)
         self.diagnostics.add('layer', self._layer_status)
+        self.resend_timers = {}
+        self.job_sha: Dict[int, str] = {}
+        self.request_pub = self.create_publisher(FrameRequest, 'pbf/frame_request',
+                                                 qos.LATCHED_QOS)
+        self.resume()
         self.create_subscription(LayerJob, 'pbf/job', self.on_job, qos.LATCHED_SUB_QOS)
         self.create_subscription(MeltPoolFrame, 'pbf/melt_pool', self.on_frame, qos.STREAM_QOS)
         self.create_subscription(LayerDone, 'pbf/layer_done', self.on_done, qos.LATCHED_SUB_QOS)
@@ -171,6 +189,22 @@ class Voxelizer(Node):
         stat.add('layer-end latency, last [ms]', 1e3 * st['latency_last'])
         stat.add('layer-end latency, max [ms]', 1e3 * st['latency_max'])
 
+    def resume(self) -> None:
+        """Take the layers mapped in ``output_dir`` as done; publish the newest map again."""
+        saved = list_layer_npz(self.output_dir)
+        if not saved:
+            return
+        self.published.update(layer for layer, _ in saved)
+        layer, path = saved[-1]
+        try:
+            result = load_layer_npz(path)
+        except (OSError, ValueError, KeyError) as exc:
+            raise ValueError(f'cannot resume from {path}: {exc}') from None
+        self.publish_map(result)
+        self.get_logger().info(f'resumed from {self.output_dir}: layers '
+                               f'{saved[0][0]}..{layer} mapped, map of layer {layer} published '
+                               'again')
+
     # ------------------------------------------------------------------ jobs
 
     def read_job(self, msg: LayerJob) -> Optional[LayerAccumulator]:
@@ -179,7 +213,8 @@ class Voxelizer(Node):
         log = self.get_logger()
         path = Path(msg.job_path)
         try:
-            data = jobfile.read_job_bytes(path, msg.sha256, require_sha=False)
+            data = jobfile.read_job_bytes(path, msg.sha256, require_sha=False,
+                                          data=bytes(msg.job_data))
         except ValueError as exc:
             log.error(f'job of layer {msg.layer} not voxelised: {exc}')
             return None
@@ -205,6 +240,7 @@ class Voxelizer(Node):
             self.pending.pop(layer, None)
             return
         self.layers[layer] = acc
+        self.job_sha[layer] = msg.sha256
         for frame in self.pending.pop(layer, []):
             self.num_pending -= 1
             self.add(acc, frame)
@@ -261,31 +297,56 @@ class Voxelizer(Node):
         elif layer not in self.grace_timers:
             self.grace_timers[layer] = self.create_timer(self.values['grace_period'],
                                                          lambda: self.finish(layer))
+            after = self.values['resend_after']
+            if 0 < after < self.values['grace_period']:
+                self.resend_timers[layer] = self.create_timer(after,
+                                                              lambda: self.request(layer))
 
-    def finish(self, layer: int) -> None:
-        """Compute, save and publish the map of ``layer`` (once)."""
-        timer = self.grace_timers.pop(layer, None)
+    def request(self, layer: int) -> None:
+        """Ask the layer's source for the frames it still lacks; restart its grace period."""
+        timer = self.resend_timers.pop(layer, None)
         if timer is not None:
             timer.cancel()
             self.destroy_timer(timer)
+        acc = self.layers.get(layer)
+        if acc is None or acc.complete:
+            return
+        missing = acc.missing()
+        acc.expect_again(missing)
+        msg = FrameRequest(layer=layer, job_sha256=self.job_sha.get(layer, ''))
+        msg.samples = missing.astype('uint32').tolist()
+        msg.header.stamp = self.get_clock().now().to_msg()
+        qos.publish_acked(self.request_pub, msg, self.get_logger())
+        self.get_logger().warning(f'layer {layer}: {missing.size} of {acc.num_samples} frames '
+                                  'missing after its LayerDone: asked the source for them again')
+        grace = self.grace_timers.pop(layer, None)
+        if grace is not None:
+            grace.cancel()
+            self.destroy_timer(grace)
+        self.grace_timers[layer] = self.create_timer(self.values['grace_period'],
+                                                     lambda: self.finish(layer))
+
+    def finish(self, layer: int) -> None:
+        """Compute, save and publish the map of ``layer`` (once)."""
+        for timers in (self.grace_timers, self.resend_timers):
+            timer = timers.pop(layer, None)
+            if timer is not None:
+                timer.cancel()
+                self.destroy_timer(timer)
         acc = self.layers.pop(layer, None)
+        self.job_sha.pop(layer, None)
         if acc is None or layer in self.published:
             return
         result = acc.finish()
         self.published.add(layer)
         done = self.done.pop(layer, None)
-        save_layer_npz(result, self.output_dir)
-        msg = voxel_map_msg(layer, result.grid, result.y_s, result.counts,
-                            result.samples_received, result.samples_expected, result.feature,
-                            result.unit, stamp=self.get_clock().now().to_msg())
-        msg.header.frame_id = 'build_plate'
-        qos.publish_acked(self.pub, msg, self.get_logger())
-        if self.image_pubs is not None:
-            v = self.values
-            for pub, img in zip(self.image_pubs, map_image_msgs(
-                    result.y_s, result.grid, v['preview_min'], v['preview_max'],
-                    msg.header.stamp)):
-                pub.publish(img)
+        try:
+            save_layer_npz(result, self.output_dir)
+        except OSError as exc:
+            stop_fatal(self, f'layer {layer}: cannot write its map in {self.output_dir}: '
+                       f'{exc.strerror or exc}; no map published, the build stops')
+            return
+        self.publish_map(result)
         self.account(layer, result)
         rejected = {k: n for k, n in result.rejects.items() if n}
         sent = '' if done is None else f', {done.samples_sent} sent'
@@ -296,6 +357,20 @@ class Voxelizer(Node):
             self.get_logger().info(text)
         else:
             self.get_logger().warning(text)
+
+    def publish_map(self, result) -> None:
+        """Publish the VoxelMap of a layer's result (acknowledged), then its images."""
+        msg = voxel_map_msg(result.layer, result.grid, result.y_s, result.counts,
+                            result.samples_received, result.samples_expected, result.feature,
+                            result.unit, stamp=self.get_clock().now().to_msg())
+        msg.header.frame_id = 'build_plate'
+        qos.publish_acked(self.pub, msg, self.get_logger())
+        if self.image_pubs is not None:
+            v = self.values
+            for pub, img in zip(self.image_pubs, map_image_msgs(
+                    result.y_s, result.grid, v['preview_min'], v['preview_max'],
+                    msg.header.stamp)):
+                pub.publish(img)
 
     def stop_work(self) -> Optional[str]:
         """Return the layers a stop leaves without a map (the node has no long work)."""

@@ -17,7 +17,7 @@ from pbf_core import jobfile
 from pbf_core.geometry import make_part
 from pbf_core.scanpath import part_grid, plan_layer, ScanParams
 from pbf_core.voxelize import load_layer_npz
-from pbf_interfaces.msg import LayerDone, LayerJob, MeltPoolFrame, VoxelMap
+from pbf_interfaces.msg import FrameRequest, LayerDone, LayerJob, MeltPoolFrame, VoxelMap
 from pbf_tools import qos
 from pbf_tools.conversions import frame_msg, grid_to_msg
 from pbf_tools.testing import private_domain, record_log, RosHarness
@@ -82,7 +82,7 @@ class Layer:
 class Harness(RosHarness):
     """A private context with the voxelizer and a peer that feeds it and takes its maps."""
 
-    def __init__(self, domain_id: int, out: Path, grace_period: float) -> None:
+    def __init__(self, domain_id: int, out: Path, grace_period: float, **params) -> None:
         super().__init__(domain_id, 'voxelizer_test_peer', spin_timeout=30.0)
         self.maps = []
         self.job_pub = self.peer.create_publisher(LayerJob, 'pbf/job', qos.LATCHED_QOS)
@@ -92,7 +92,11 @@ class Harness(RosHarness):
         self.peer.create_subscription(VoxelMap, 'pbf/voxel_map', self.maps.append,
                                       qos.LATCHED_SUB_QOS)
         self.out = out
-        self.vox = self.node(Voxelizer, output_dir=str(out), grace_period=grace_period)
+        self.requests = []
+        self.peer.create_subscription(FrameRequest, 'pbf/frame_request', self.requests.append,
+                                      qos.LATCHED_SUB_QOS)
+        self.vox = self.node(Voxelizer, output_dir=str(out), grace_period=grace_period,
+                             **params)
         self.log = record_log(self.vox)
         self.published = []
         real = self.vox.pub.publish
@@ -138,8 +142,8 @@ def make(monkeypatch, tmp_path):
     made = []
     with private_domain(monkeypatch) as lock:
 
-        def factory(grace_period=30.0):
-            h = Harness(lock.domain_id, tmp_path / 'layers', grace_period)
+        def factory(grace_period=30.0, **params):
+            h = Harness(lock.domain_id, tmp_path / 'layers', grace_period, **params)
             made.append(h)
             return h
         try:
@@ -307,3 +311,43 @@ def test_grace_period_publishes_without_all_frames(make, tmp_path):
     assert h.log.find('warning', f'from {keep.sum()}/{lay.n} frames, {keep.sum()} sent')
     assert h.published == [1]
     assert (h.out / 'layer_1.npz').is_file()
+
+
+def test_frames_missing_after_the_layer_done_are_asked_for_again(make, tmp_path):
+    """A voxelizer that lost frames (restarted mid-layer) gets them again from the source."""
+    h = make(grace_period=20.0, resend_after=0.3)
+    lay = Layer(tmp_path, 2)
+    lay.job.job_data = Path(lay.job.job_path).read_bytes()   # bytes, as the bridge sends them
+    Path(lay.job.job_path).unlink()
+    h.job(lay)
+    lost = np.arange(lay.n // 3, 2 * lay.n // 3)
+    h.frames(lay.frame(k) for k in np.setdiff1d(np.arange(lay.n), lost))
+    t0 = time.monotonic()
+    h.done(lay)
+    assert h.spin_until(lambda: h.requests, timeout=10.0)
+    (req,) = h.requests
+    assert (req.layer, req.job_sha256) == (2, lay.job.sha256)
+    np.testing.assert_array_equal(np.asarray(req.samples), lost)
+    h.frames(lay.frame(k) for k in req.samples)         # sent again, after later ones
+    msg = h.voxel_map(2, timeout=10.0)
+    assert time.monotonic() - t0 < 10.0                   # complete: no grace period waited
+    y_s, c = lay.expected(np.ones(lay.n, bool))
+    np.testing.assert_array_equal(values(msg), y_s.astype(np.float32))
+    assert (msg.samples_received, msg.samples_expected) == (lay.n, lay.n)
+    assert h.log.find('warning', f'layer 2: {lost.size} of {lay.n} frames missing')
+
+
+def test_a_restarted_voxelizer_publishes_its_newest_map_again(make, tmp_path):
+    h = make()
+    lay = Layer(tmp_path, 3)
+    h.job(lay)
+    h.frames(lay.frame(k) for k in range(lay.n))
+    h.done(lay)
+    first = h.voxel_map(3)
+    h.close()
+    again = make()                      # the same output_dir: its maps are the done layers
+    msg = again.voxel_map(3)
+    np.testing.assert_array_equal(values(msg), values(first))
+    assert 3 in again.vox.published
+    again.job(lay)                      # the latched job of a mapped layer is not taken again
+    assert 3 not in again.vox.layers
