@@ -14,6 +14,7 @@
   <exec_depend>pbf_interfaces</exec_depend>
   <exec_depend>pbf_core</exec_depend>
   <exec_depend>pbf_tools</exec_depend>
+  <exec_depend>pbf_scanner_bridge</exec_depend>
 
   <test_depend>ament_flake8</test_depend>
   <test_depend>ament_pep257</test_depend>

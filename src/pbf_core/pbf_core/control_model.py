@@ -29,11 +29,13 @@ Units: mm, s, W, K, px.
 """
 
 from collections import OrderedDict
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, replace
 import hashlib
 import math
+import threading
 import time
-from typing import Optional
+from typing import Dict, Optional
 
 import numba as nb
 import numpy as np
@@ -145,6 +147,7 @@ class LayerControlModel:
         return np.where(self.measured, y, np.nan)
 
 
+_CACHE_LOCK = threading.Lock()
 _IMPULSES: 'OrderedDict[tuple, np.ndarray]' = OrderedDict()
 _MODELS: 'OrderedDict[str, LayerControlModel]' = OrderedDict()
 CACHE_SIZE = 128
@@ -153,8 +156,9 @@ CACHE_SIZE = 128
 
 def model_cache_clear() -> None:
     """Forget the cached models and impulse responses."""
-    _IMPULSES.clear()
-    _MODELS.clear()
+    with _CACHE_LOCK:
+        _IMPULSES.clear()
+        _MODELS.clear()
 
 
 def impulse_response(config: plant.PlantConfig, layer_thickness: float, lags: int,
@@ -169,7 +173,8 @@ def impulse_response(config: plant.PlantConfig, layer_thickness: float, lags: in
     key = (config.mesh_size, config.window_layers, config.cells, config.material,
            config.absorptivity, config.sample_rate, float(layer_thickness), int(lags),
            int(reach))
-    got = _IMPULSES.get(key)
+    with _CACHE_LOCK:
+        got = _IMPULSES.get(key)
     if got is not None:
         return got
     from .thermal import ThermalModel
@@ -191,9 +196,10 @@ def impulse_response(config: plant.PlantConfig, layer_thickness: float, lags: in
     out = plant_engine.impulse_top(x, rates, (len(cells), side, side), kf, limits, model.dt,
                                    at, val, int(lags), 2 * reach, int(reach))
     out.flags.writeable = False
-    _IMPULSES[key] = out
-    while len(_IMPULSES) > 8:
-        _IMPULSES.popitem(last=False)
+    with _CACHE_LOCK:
+        _IMPULSES[key] = out
+        while len(_IMPULSES) > 8:
+            _IMPULSES.popitem(last=False)
     return out
 
 
@@ -295,18 +301,19 @@ def layer_model(part: Part, layer: int, job: jobfile.ScanJob, grid: VoxelGrid,
     mask = plant.window_mask(part, int(layer), state.origin, state.shape, pc.mesh_size,
                              pc.cells)
     key = _path_hash(inp, mask, grid, pc, config, part.layer_thickness, state.origin)
-    got = _MODELS.get(key)
+    with _CACHE_LOCK:
+        got = _MODELS.get(key)
+        if got is not None:
+            _MODELS.move_to_end(key)
     if got is not None:
-        _MODELS.move_to_end(key)
         return replace(got, layer=int(layer), build_time=0.0)
     n = grid.num_voxels
     voxel = grid.voxel_of(inp.positions)
     if n_t == 0:
         empty = np.zeros(n, np.int64)
-        model = LayerControlModel(int(layer), grid, key, empty, sp.csr_matrix((n, n)),
-                                  np.zeros((n, n)), np.zeros(n), time.perf_counter() - t0)
-        _MODELS[key] = model
-        return model
+        return _remember(key, LayerControlModel(int(layer), grid, key, empty,
+                                                sp.csr_matrix((n, n)), np.zeros((n, n)),
+                                                np.zeros(n), time.perf_counter() - t0))
     sets = sample_sets_from_voxels(voxel, n)
     q = average_operator(sets, n_t)
     p = lookup_operator(sets, n_t, 'forward')
@@ -334,11 +341,15 @@ def layer_model(part: Part, layer: int, job: jobfile.ScanJob, grid: VoxelGrid,
     carried = w * scale[:, None]
     lone = (rs <= 0) & (b1 > 0)                 # heat from beyond the reach only: its own
     carried[lone, lone] = b1[lone]
-    model = LayerControlModel(int(layer), grid, key, counts, own, carried, np.asarray(b1),
-                              time.perf_counter() - t0)
-    _MODELS[key] = model
-    while len(_MODELS) > CACHE_SIZE:
-        _MODELS.popitem(last=False)
+    return _remember(key, LayerControlModel(int(layer), grid, key, counts, own, carried,
+                                            np.asarray(b1), time.perf_counter() - t0))
+
+
+def _remember(key: str, model: LayerControlModel) -> LayerControlModel:
+    with _CACHE_LOCK:
+        _MODELS[key] = model
+        while len(_MODELS) > CACHE_SIZE:
+            _MODELS.popitem(last=False)
     return model
 
 
@@ -371,6 +382,33 @@ class PlannedModels:
         self.grid = grid
         self.job_options = dict(job_options or {})
         self.config = config if config is not None else ModelConfig()
+        self._pool: Optional[ThreadPoolExecutor] = None
+        self._pending: Dict[int, Future] = {}
+        self._lock = threading.Lock()
+
+    def prefetch(self, layer: int) -> None:
+        """Build the model of ``layer`` in a background thread, for a later ``models(layer)``.
+
+        The compiled parts of the build release the GIL, so it overlaps the caller's work.
+        """
+        with self._lock:
+            if layer in self._pending or not 0 <= int(layer) < self.part.num_layers:
+                return
+            if self._pool is None:
+                self._pool = ThreadPoolExecutor(1, thread_name_prefix='control-model')
+            self._pending[int(layer)] = self._pool.submit(self._build, int(layer))
+
+    def close(self) -> None:
+        """Drop the builds not started and wait for the running one."""
+        with self._lock:
+            pool, self._pool = self._pool, None
+            self._pending.clear()
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
+
+    def _build(self, layer: int) -> LayerControlModel:
+        return layer_model(self.part, layer, self.job(layer), self.grid,
+                           self.scan.sample_rate, self.scan.sampling, self.config)
 
     def job(self, layer: int) -> jobfile.ScanJob:
         """Return the planned job of ``layer`` at nominal power."""
@@ -381,8 +419,11 @@ class PlannedModels:
                                  **self.job_options)
 
     def __call__(self, layer: int) -> Optional[LayerControlModel]:
-        """Return the model of ``layer`` (None outside the part)."""
+        """Return the model of ``layer`` (None outside the part); waits for a prefetch."""
         if not 0 <= int(layer) < self.part.num_layers:
             return None
-        return layer_model(self.part, int(layer), self.job(layer), self.grid,
-                           self.scan.sample_rate, self.scan.sampling, self.config)
+        with self._lock:
+            pending = self._pending.pop(int(layer), None)
+        if pending is not None:
+            return pending.result()
+        return self._build(int(layer))

@@ -196,44 +196,53 @@ def run_loop(setup: LoopSetup, out_dir: Optional[Union[str, Path]] = None,
     nominal = float(opts.get('nominal_power', 250.0))
     last_good = np.full(setup.grid.num_voxels, nominal)
     out: List[LoopLayer] = []
-    for layer in range(setup.first_layer, setup.end_layer):
-        t0 = time.perf_counter()
-        plan = plan_layer(setup.part, layer, setup.scan, setup.grid)
-        job = jobfile.build_job(plan, last_good, **opts)
-        xml = jobfile.render_job(job)
-        if jobs_dir is not None:
-            jobfile.atomic_write(jobs_dir / f'scan_{layer}.xml', xml)
-        try:
-            run = jobfile.read_job(xml, strict=True, power_range=tuple(setup.laser_range))
-        except jobfile.JobFileError as exc:
-            raise ValueError(f'layer {layer}: the plant refuses the job: {exc}') from None
-        t1 = time.perf_counter()
-        res = plant.simulate_layer(run, state, config, plant.layer_rng(setup.seed, layer),
-                                   renderer)
-        plant_time = time.perf_counter() - t1
-        result = _voxel_map(xml, layer, res.frames, res.positions, setup)
-        if layers_dir is not None:
-            save_layer_npz(result, layers_dir)
-        values = result.y_s.astype(np.float32).astype(np.float64)
-        update = controller.update(layer, values, setup.grid, result.counts > 0, models)
-        table = update.table if update.accepted else None
-        used = last_good.copy()
-        if table is not None:
+    try:
+        for layer in range(setup.first_layer, setup.end_layer):
+            t0 = time.perf_counter()
+            if models is not None:            # built while the plant runs the layer
+                models.prefetch(layer)
+                models.prefetch(layer + 1)
+            plan = plan_layer(setup.part, layer, setup.scan, setup.grid)
+            job = jobfile.build_job(plan, last_good, **opts)
+            xml = jobfile.render_job(job)
+            if jobs_dir is not None:
+                jobfile.atomic_write(jobs_dir / f'scan_{layer}.xml', xml)
+            try:
+                run = jobfile.read_job(xml, strict=True, power_range=tuple(setup.laser_range))
+            except jobfile.JobFileError as exc:
+                raise ValueError(f'layer {layer}: the plant refuses the job: {exc}') from None
+            t1 = time.perf_counter()
+            res = plant.simulate_layer(run, state, config, plant.layer_rng(setup.seed, layer),
+                                       renderer)
+            plant_time = time.perf_counter() - t1
+            result = _voxel_map(xml, layer, res.frames, res.positions, setup)
             if layers_dir is not None:
-                run_files.save_power_npz(
-                    run_files.power_npz_path(layers_dir, table.layer), table.power, table.layer,
-                    table.grid, table.nominal_power, table.min_power, table.max_power,
-                    reference=update.reference, gamma=controller.config.gamma)
-            received = table.message_power().astype(np.float64)
-            last_good = safe_table(received, last_good, nominal,
-                                   float(opts.get('min_power', 0.0)),
-                                   float(opts.get('max_power', np.inf)),
-                                   setup.max_change).power
-        state = plant.recoat(state, res, config)
-        row = LoopLayer(layer, used, result, table,
-                        update.note if update.accepted else update.reason, plant_time,
-                        time.perf_counter() - t0)
-        out.append(row)
-        if progress is not None:
-            progress(row)
+                save_layer_npz(result, layers_dir)
+            values = result.y_s.astype(np.float32).astype(np.float64)
+            update = controller.update(layer, values, setup.grid, result.counts > 0, models)
+            table = update.table if update.accepted else None
+            used = last_good.copy()
+            if table is not None:
+                if layers_dir is not None:
+                    run_files.save_power_npz(
+                        run_files.power_npz_path(layers_dir, table.layer), table.power,
+                        table.layer, table.grid, table.nominal_power, table.min_power,
+                        table.max_power, reference=update.reference,
+                        gamma=controller.config.gamma, law=controller.config.law,
+                        scales=controller.scales)
+                received = table.message_power().astype(np.float64)
+                last_good = safe_table(received, last_good, nominal,
+                                       float(opts.get('min_power', 0.0)),
+                                       float(opts.get('max_power', np.inf)),
+                                       setup.max_change).power
+            state = plant.recoat(state, res, config)
+            row = LoopLayer(layer, used, result, table,
+                            update.note if update.accepted else update.reason, plant_time,
+                            time.perf_counter() - t0)
+            out.append(row)
+            if progress is not None:
+                progress(row)
+    finally:
+        if models is not None:
+            models.close()
     return out

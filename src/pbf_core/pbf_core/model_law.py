@@ -36,6 +36,7 @@ import math
 from typing import Dict, List, Optional, TYPE_CHECKING
 
 import numpy as np
+from scipy import ndimage
 from scipy.optimize import lsq_linear
 
 if TYPE_CHECKING:
@@ -52,7 +53,8 @@ class LawSettings:
     first_penalty: float = 1.0
     prior_elasticity: float = 2.0
     prior_weight: float = 25.0
-    forgetting: float = 0.7
+    forgetting: float = 0.9
+    smoothing: float = 2.0
     nominal_power: float = 250.0
     min_power: float = 150.0
     max_power: float = 350.0
@@ -190,6 +192,17 @@ def bounded_ridge(gain: np.ndarray, error: np.ndarray, lam: float, lo: np.ndarra
     return np.clip(lsq_linear(a, b, bounds=(lo, hi), method='bvls').x, lo, hi)
 
 
+def _smooth(values: np.ndarray, mask: np.ndarray, shape, sigma: float) -> np.ndarray:
+    """Normalised Gaussian average of ``values`` over the ``mask`` voxels (``sigma`` voxels)."""
+    if sigma <= 0:
+        return np.where(mask, values, 0.0)
+    w = mask.reshape(shape).astype(float)
+    v = np.where(mask, values, 0.0).reshape(shape)
+    num = ndimage.gaussian_filter(v * w, sigma, mode='constant')
+    den = ndimage.gaussian_filter(w, sigma, mode='constant')
+    return np.where(den > 1e-12, num / np.maximum(den, 1e-300), 0.0).ravel()
+
+
 def _finite(value: Optional[float], fallback: Optional[float]) -> Optional[float]:
     return value if value is not None and math.isfinite(value) else fallback
 
@@ -246,10 +259,16 @@ def model_update(state: ModelLawState, settings: LawSettings, layer: int, y: np.
     if last.size == n and state.k_carried is not None:
         both = ok & np.isfinite(last)
         if np.count_nonzero(both) >= 3:
-            d_own = own[both] - np.asarray(state.last_own, float)[both]
-            d_rest = ((y[both] - last[both])
-                      - state.k_carried * (carried[both]
-                                           - np.asarray(state.last_carried, float)[both]))
+            d_own = own - np.asarray(state.last_own, float)
+            d_rest = ((y - last)
+                      - state.k_carried * (carried - np.asarray(state.last_carried, float)))
+            # smoothed over the neighbouring voxels: the update feeds each map's noise back
+            # into the next powers, which biases a voxel-by-voxel regression upwards (by about
+            # one over the step fraction); the power changes the law makes on purpose are
+            # smooth and stay
+            shape = (model.grid.ny, model.grid.nx)
+            d_own = _smooth(d_own, both, shape, settings.smoothing)[both]
+            d_rest = _smooth(d_rest, both, shape, settings.smoothing)[both]
             d_own = d_own - d_own.mean()
             d_rest = d_rest - d_rest.mean()
             lam = settings.forgetting

@@ -44,6 +44,11 @@ class PowerFile:
     gamma : float
         Learning gain of the update that made the table (the live value: ``ros2 param set
         /silc gamma`` changes it during a build); NaN in a file without it.
+    law : str
+        The learning law that made the table (``'p'`` or ``'model'``; ``'p'`` in a file
+        without it).
+    k_own, k_carried : float
+        The model law's scales when it made the table [px/W, px/K]; NaN otherwise.
     """
 
     layer: int
@@ -54,6 +59,9 @@ class PowerFile:
     reference: float
     grid: Optional[VoxelGrid]
     gamma: float = math.nan
+    law: str = 'p'
+    k_own: float = math.nan
+    k_carried: float = math.nan
 
     def filled(self) -> np.ndarray:
         """Return the powers with NaN replaced by the nominal power."""
@@ -68,7 +76,8 @@ def power_npz_path(directory: PathLike, layer: int) -> Path:
 def save_power_npz(path: PathLike, power: np.ndarray, layer: int,
                    grid: Optional[VoxelGrid], nominal_power: float, min_power: float,
                    max_power: float, reference: Optional[float] = None,
-                   gamma: Optional[float] = None) -> Path:
+                   gamma: Optional[float] = None, law: str = 'p',
+                   scales: Optional[Tuple[float, float]] = None) -> Path:
     """Save the power table used for ``layer`` atomically (temp, fsync, os.replace).
 
     Parameters
@@ -87,6 +96,10 @@ def save_power_npz(path: PathLike, power: np.ndarray, layer: int,
         y_d in use; None or NaN before it is known.
     gamma : float, optional
         Learning gain of the update that made the table; None or NaN if unknown.
+    law : str
+        The learning law that made the table.
+    scales : (float, float), optional
+        ``(k_own, k_carried)`` of the model law [px/W, px/K].
 
     Returns
     -------
@@ -105,6 +118,10 @@ def save_power_npz(path: PathLike, power: np.ndarray, layer: int,
         'max_power': np.float64(max_power),
         'reference': np.float64(ref),
         'gamma': np.float64(math.nan if gamma is None else float(gamma)),
+        'law': np.array(str(law)),
+        'k_own': np.float64(math.nan if scales is None or scales[0] is None else scales[0]),
+        'k_carried': np.float64(math.nan if scales is None or scales[1] is None
+                                else scales[1]),
         'origin_x': np.float64(grid.origin_x if grid else 0.0),
         'origin_y': np.float64(grid.origin_y if grid else 0.0),
         'voxel_size': np.float64(grid.voxel_size if grid else 0.0),
@@ -125,7 +142,11 @@ def load_power_npz(path: PathLike) -> PowerFile:
                          nominal_power=float(z['nominal_power']),
                          min_power=float(z['min_power']), max_power=float(z['max_power']),
                          reference=float(z['reference']), grid=grid,
-                         gamma=float(z['gamma']) if 'gamma' in z.files else math.nan)
+                         gamma=float(z['gamma']) if 'gamma' in z.files else math.nan,
+                         law=str(z['law']) if 'law' in z.files else 'p',
+                         k_own=float(z['k_own']) if 'k_own' in z.files else math.nan,
+                         k_carried=(float(z['k_carried']) if 'k_carried' in z.files
+                                    else math.nan))
 
 
 def list_power_npz(directory: PathLike) -> List[Tuple[int, Path]]:

@@ -158,7 +158,7 @@ class SilcConfig:
     model_first_penalty: float = 1.0
     model_prior_elasticity: float = 2.0
     model_prior_weight: float = 25.0
-    model_forgetting: float = 0.7
+    model_forgetting: float = 0.9
 
     def __post_init__(self) -> None:
         """Validate and normalise the fields."""
@@ -587,6 +587,14 @@ class SilcController:
     def state(self) -> SilcState:
         """Return the live controller state; do not modify it."""
         return self._state
+
+    @property
+    def scales(self) -> Optional[Tuple[float, float]]:
+        """``(k_own, k_carried)`` the model law holds [px/W, px/K] (None for the P-type)."""
+        law = self._state.law
+        if self.config.law != 'model' or law.k_own is None:
+            return None
+        return (law.k_own, law.k_carried)
 
     def table(self) -> PowerTable:
         """Return the current table, for layer ``state.table_layer``."""

@@ -26,9 +26,11 @@ from typing import Any, Mapping, Optional, TYPE_CHECKING
 
 import numpy as np
 from pbf_core import imaging, run_files
-from pbf_core.silc import CONFIG_DESCRIPTIONS, LAWS, SilcConfig, SilcController
+from pbf_core.jobfile import DELAY_FIELDS
+from pbf_core.silc import CONFIG_DESCRIPTIONS, grids_match, LAWS, SilcConfig, SilcController
 from pbf_core.thermal import STEEL
 from pbf_interfaces.msg import PowerTable, VoxelMap
+from pbf_scanner_bridge import node as bridge
 from pbf_tools import diagnostics, qos
 from pbf_tools.conversions import float32_field, grid_from_msg, map_image_msgs, power_table_msg
 from pbf_tools.noderun import FatalError, run_node
@@ -38,7 +40,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import Image
 
 if TYPE_CHECKING:
-    from pbf_core.control_model import ModelConfig
+    from pbf_core.control_model import ModelConfig, PlannedModels
 
 
 def _reference_check(value: str) -> Optional[str]:
@@ -52,6 +54,13 @@ def _reference_check(value: str) -> Optional[str]:
         return f"reference must be 'auto' or a number >= 0, got {value!r}"
     return None
 
+
+# The model law plans each next layer as the bridge will (its own parameters, so a run gives
+# both the same values); the powers SILC publishes are its own min/max/nominal.
+PLAN_PARAMS = tuple(p for p in bridge.PARAMS if p.name in (
+    'part', 'num_layers', 'first_layer', 'layer_thickness', 'hatch_spacing', 'hatch_angle',
+    'layer_rotation', 'serpentine', 'speed', 'jump_speed', 'sample_rate', 'sampling',
+    'voxel_size', 'grid_margin', 'lookup', 'power_resolution', *DELAY_FIELDS))
 
 PARAMS = (
     Param('gamma', 0.2, 'learning gain gamma [W/px] of u(l+1) = u(l) + gamma (y_d - y(l))',
@@ -79,7 +88,7 @@ PARAMS = (
           100.0, read_only=True),
     Param('model_prior_weight', 25.0, CONFIG_DESCRIPTIONS['model_prior_weight'], 1e-6, 1e9,
           read_only=True),
-    Param('model_forgetting', 0.7, CONFIG_DESCRIPTIONS['model_forgetting'], 1e-3, 1.0,
+    Param('model_forgetting', 0.9, CONFIG_DESCRIPTIONS['model_forgetting'], 1e-3, 1.0,
           read_only=True),
     Param('model_conductivity', STEEL.conductivity * 1000.0, 'model law: thermal '
           "conductivity of the control model [W/(m K)] (the model's own guess, not the "
@@ -88,6 +97,7 @@ PARAMS = (
           'control model [mm^2/s]', 1e-3, 1e4, read_only=True),
     Param('model_absorptivity', 0.35, 'model law: absorptivity of the control '
           'model', 1e-3, 1.0, read_only=True),
+    *PLAN_PARAMS,
     Param('state_dir', 'silc_state', 'folder of the saved controller state (resumed on start)',
           read_only=True),
     Param('output_dir', '', "folder for power_<layer>.npz of every published table ('' = none)",
@@ -115,6 +125,13 @@ def silc_config(v: Mapping[str, Any]) -> SilcConfig:
         model_prior_weight=v['model_prior_weight'], model_forgetting=v['model_forgetting'])
 
 
+def planned_models(v: Mapping[str, Any]) -> 'PlannedModels':
+    """Return the control models of the layers the bridge will plan with the values."""
+    from pbf_core.control_model import PlannedModels
+    part, scan, grid, _ = bridge.bridge_setup(v)
+    return PlannedModels(part, scan, grid, bridge.job_options(v), model_config(v))
+
+
 def model_config(v: Mapping[str, Any]) -> 'ModelConfig':
     """Return the control model's physics of the values of PARAMS."""
     from pbf_core.control_model import ModelConfig
@@ -137,6 +154,7 @@ class SilcNode(Node):
         if self.output_dir is not None:
             self.output_dir.mkdir(parents=True, exist_ok=True)
         self.controller = SilcController.resume(self.state_dir, self.config)
+        self.models = planned_models(v) if self.config.law == 'model' else None
         self.pub = self.create_publisher(PowerTable, 'pbf/power_table', qos.LATCHED_QOS)
         self.worker = Worker(self, 'silc_updates')
         self.image_pubs = None
@@ -152,6 +170,9 @@ class SilcNode(Node):
         self.sub = self.create_subscription(VoxelMap, 'pbf/voxel_map', self.on_map,
                                             qos.LATCHED_SUB_QOS)
         st = self.controller.state
+        if self.models is not None:         # the first maps' models, built in the background
+            self.models.prefetch(st.table_layer)
+            self.models.prefetch(st.table_layer + 1)
         if st.grid is not None and st.last_layer is not None and st.last_layer >= 0:
             self.get_logger().info(
                 f'resumed from {self.state_dir}: last map layer {st.last_layer}, '
@@ -245,7 +266,15 @@ class SilcNode(Node):
               config: SilcConfig, stamp) -> None:
         """Update the controller from a map, save the state, publish the table (worker)."""
         self.controller.config = config
-        update = self.controller.update(layer, values, grid, part)
+        models = self.models
+        if models is not None and not grids_match(models.grid, grid):
+            self.get_logger().error(
+                f'layer {layer}: the map grid {grid} is not the planned grid {models.grid} '
+                "(give SILC the bridge's part and grid parameters); P-type step")
+            models = None
+        update = self.controller.update(layer, values, grid, part, models)
+        if self.models is not None:
+            self.models.prefetch(layer + 2)   # built while the next layer runs
         if not update.accepted:
             self.reject(layer, update.reason, 'warning')
             return
@@ -278,7 +307,8 @@ class SilcNode(Node):
         run_files.save_power_npz(
             run_files.power_npz_path(self.output_dir, table.layer), table.power, table.layer,
             table.grid, table.nominal_power, table.min_power, table.max_power,
-            reference=reference, gamma=self.config.gamma if gamma is None else gamma)
+            reference=reference, gamma=self.config.gamma if gamma is None else gamma,
+            law=self.config.law, scales=self.controller.scales)
 
     def publish(self, table, stamp=None) -> None:
         """Publish a core power table (stamped now unless ``stamp`` is given)."""
@@ -311,8 +341,10 @@ class SilcNode(Node):
         return (f'layer {st.table_layer}: its table is published, its voxel map not yet in')
 
     def destroy_node(self) -> None:
-        """Stop the worker thread, then destroy the node."""
+        """Stop the worker thread and the model builds, then destroy the node."""
         self.worker.stop()
+        if self.models is not None:
+            self.models.close()
         super().destroy_node()
 
 

@@ -82,6 +82,13 @@ def build_params(args: argparse.Namespace, plant: bool = True) -> RunConfig:
             config = RunConfig.from_mapping(None, **options)
     except RunConfigError as exc:
         raise DemoError(str(exc)) from None
+    over: Dict[str, Dict[str, Any]] = {}
+    if getattr(args, 'law', None):
+        over['silc'] = {'law': args.law}
+    if getattr(args, 'realtime', False):
+        over['sim_plant'] = {'realtime': True}
+    if over:
+        config = config.with_sections(over)
     sim = config.section('sim_plant')
     if plant and 'absorptivity_curve' not in sim:
         if 'absorptivity' in sim:
@@ -124,6 +131,14 @@ def pin_part(config: RunConfig, run_dir: Path) -> RunConfig:
     return config.with_sections({'run': {'part': str(dest)}})
 
 
+SILC_PLAN_KEYS = (
+    'layer_thickness', 'hatch_spacing', 'hatch_angle', 'layer_rotation', 'serpentine', 'speed',
+    'jump_speed', 'sample_rate', 'sampling', 'voxel_size', 'grid_margin', 'first_layer',
+    'lookup', 'power_resolution', 'jump_delay', 'mark_delay', 'polygon_delay',
+    'laser_on_delay', 'laser_off_delay')
+"""The bridge's planning values SILC takes too (the model law plans the next layer)."""
+
+
 def node_parameters(config: RunConfig, name: str, run_dir: Path) -> Dict[str, Any]:
     """Return the ROS parameters of node ``name`` for this run.
 
@@ -133,6 +148,9 @@ def node_parameters(config: RunConfig, name: str, run_dir: Path) -> Dict[str, An
     own: Dict[str, Any] = {'part': config.part, 'num_layers': config.layers}
     not_common: tuple = ()
     if name == 'silc':
+        # the model law plans the next layers as the bridge will: the bridge's own values
+        bridge = config.node_values('scanner_bridge')
+        own.update({k: bridge[k] for k in SILC_PLAN_KEYS if k in bridge})
         own.update(start_layer=(config.layers + 1 if config.open_loop
                                 else config.control_start),
                    state_dir=str(run_dir / 'silc_state'), output_dir=str(run_dir / 'layers'))
@@ -628,6 +646,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--control-start', type=int, help='first controlled layer (10)')
     parser.add_argument('--open-loop', action='store_true', help='nominal power throughout')
     parser.add_argument('--params', help='YAML of parameter sections (e.g. a params.yaml)')
+    parser.add_argument('--law', choices=('p', 'model'),
+                        help="SILC's learning law: the paper's P-type (p, default) or the "
+                             'model-based one (model)')
+    parser.add_argument('--realtime', action='store_true',
+                        help="pace the plant's frames at the camera rate (the machine's time); "
+                             'default: as fast as the nodes take them')
     parser.add_argument('--out', help='run directory (default runs/<part>-<time>)')
     parser.add_argument('--view', action='store_true',
                         help='serve the build live to Foxglove (pbf view) and print its URL')

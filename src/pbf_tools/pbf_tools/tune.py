@@ -35,6 +35,16 @@ __all__ = ['add_parser', 'loop_setup', 'main', 'run_offline']
 REGIONS = ('edge', 'short', 'corner', 'interior')
 
 
+def _laws(text: str) -> List[str]:
+    laws = [t.strip() for t in str(text).split(',') if t.strip()]
+    from pbf_core.silc import LAWS
+    bad = [t for t in laws if t not in LAWS]
+    if bad or not laws:
+        raise CliError(f'--law must be a comma-separated list of {", ".join(LAWS)}, got '
+                       f'{text!r}')
+    return list(dict.fromkeys(laws))
+
+
 def _gammas(text: str) -> List[float]:
     try:
         values = [float(v) for v in text.split(',') if v.strip()]
@@ -206,8 +216,14 @@ def main(args: argparse.Namespace) -> int:
     out_dir = Path(args.out) if args.out else Path('runs') / (
         f'tune-{Path(base.part).stem}-{time.strftime("%Y%m%d-%H%M%S")}')
     out_dir = out_dir.resolve()
-    closed = [(f'gamma {g:g}', out_dir / f'gamma_{g:g}',
-               base.with_sections({'silc': {'gamma': g}})) for g in gammas]
+    laws = _laws(args.laws)
+    closed = []
+    if 'p' in laws:
+        closed += [(f'gamma {g:g}', out_dir / f'gamma_{g:g}',
+                    base.with_sections({'silc': {'gamma': g, 'law': 'p'}})) for g in gammas]
+    if 'model' in laws:
+        closed.append(('model law', out_dir / 'model', base.with_sections(
+            {'silc': {'law': 'model'}})))
     open_run = ('open loop', out_dir / 'open_loop',
                 base.with_sections({'run': {'open_loop': True}}))
     t0 = time.monotonic()
@@ -280,7 +296,9 @@ def add_parser(sub) -> None:
     p = sub.add_parser('tune', help="the demo's closed loop in one process, for a list of "
                        'learning gains, against the open loop')
     p.add_argument('--gamma', default='0.2', help='learning gains [W/px], comma-separated '
-                   '(0.2)')
+                   '(0.2), of the P-type law')
+    p.add_argument('--law', dest='laws', default='p', help="learning laws, comma-separated: p (the paper's "
+                   'P-type, for each --gamma), model (the model-based law); default p')
     p.add_argument('--part', help='prism (default), half_ellipsoid or an STL file')
     p.add_argument('--layers', type=int, help='layers to build (prism: 30)')
     p.add_argument('--control-start', type=int, help='first controlled layer (10)')
