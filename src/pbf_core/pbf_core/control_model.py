@@ -113,6 +113,9 @@ class LayerControlModel:
         The build's voxel grid.
     path_hash : str
         SHA-256 of what the model depends on (the cache key).
+    track_hash : str
+        SHA-256 of the path alone (positions, tracks, timing): equal for two layers that
+        scan the same path, whatever lies under it.
     counts : numpy.ndarray of int64
         Frames per voxel (``> 0``: the voxels the layer measures).
     own : scipy.sparse.csr_matrix
@@ -128,6 +131,7 @@ class LayerControlModel:
     layer: int
     grid: VoxelGrid
     path_hash: str
+    track_hash: str
     counts: np.ndarray
     own: sp.csr_matrix
     carried: np.ndarray
@@ -254,6 +258,13 @@ def _pair_kernel(g, spacing, frame_pos, frame_time, frame_track, frame_voxel, su
             m -= 1
 
 
+def _track_hash(inp: plant.LayerInputs) -> str:
+    h = hashlib.sha256()
+    for arr in (inp.positions, inp.idle, inp.track):
+        h.update(np.ascontiguousarray(arr).tobytes())
+    return h.hexdigest()
+
+
 def _path_hash(inp: plant.LayerInputs, mask: np.ndarray, grid: VoxelGrid,
                config: plant.PlantConfig, model_config: ModelConfig, layer_thickness: float,
                origin) -> str:
@@ -311,7 +322,7 @@ def layer_model(part: Part, layer: int, job: jobfile.ScanJob, grid: VoxelGrid,
     voxel = grid.voxel_of(inp.positions)
     if n_t == 0:
         empty = np.zeros(n, np.int64)
-        return _remember(key, LayerControlModel(int(layer), grid, key, empty,
+        return _remember(key, LayerControlModel(int(layer), grid, key, _track_hash(inp), empty,
                                                 sp.csr_matrix((n, n)), np.zeros((n, n)),
                                                 np.zeros(n), time.perf_counter() - t0))
     sets = sample_sets_from_voxels(voxel, n)
@@ -341,8 +352,9 @@ def layer_model(part: Part, layer: int, job: jobfile.ScanJob, grid: VoxelGrid,
     carried = w * scale[:, None]
     lone = (rs <= 0) & (b1 > 0)                 # heat from beyond the reach only: its own
     carried[lone, lone] = b1[lone]
-    return _remember(key, LayerControlModel(int(layer), grid, key, counts, own, carried,
-                                            np.asarray(b1), time.perf_counter() - t0))
+    return _remember(key, LayerControlModel(int(layer), grid, key, _track_hash(inp), counts,
+                                            own, carried, np.asarray(b1),
+                                            time.perf_counter() - t0))
 
 
 def _remember(key: str, model: LayerControlModel) -> LayerControlModel:

@@ -54,6 +54,7 @@ class LawSettings:
     prior_elasticity: float = 2.0
     prior_weight: float = 25.0
     forgetting: float = 0.9
+    miss_gain: float = 0.5
     smoothing: float = 2.0
     nominal_power: float = 250.0
     min_power: float = 150.0
@@ -75,6 +76,10 @@ class ModelLawState:
         Forgetting sums of the ``k_own`` regression (without the prior).
     last_map, last_own, last_carried : list of float
         The previous map and its ``O u``, ``B u`` (empty before the first map).
+    miss : list of float
+        What the model misses per voxel [px] (NaN for a voxel never measured).
+    last_track : str
+        The track hash of the last map's path.
     updates : int
         Controlled updates made.
     history : list of dict
@@ -92,6 +97,8 @@ class ModelLawState:
     last_map: List[float] = field(default_factory=list)
     last_own: List[float] = field(default_factory=list)
     last_carried: List[float] = field(default_factory=list)
+    miss: List[float] = field(default_factory=list)
+    last_track: str = ''
     updates: int = 0
     history: List[Dict] = field(default_factory=list)
 
@@ -103,6 +110,7 @@ class ModelLawState:
                 'k_own_prior': self.k_own_prior, 'rls_num': self.rls_num,
                 'rls_den': self.rls_den, 'last_map': clean(self.last_map),
                 'last_own': clean(self.last_own), 'last_carried': clean(self.last_carried),
+                'miss': clean(self.miss), 'last_track': self.last_track,
                 'updates': self.updates, 'history': list(self.history)}
 
     @classmethod
@@ -117,6 +125,7 @@ class ModelLawState:
                    rls_num=float(data.get('rls_num', 0.0)),
                    rls_den=float(data.get('rls_den', 0.0)), last_map=arr('last_map'),
                    last_own=arr('last_own'), last_carried=arr('last_carried'),
+                   miss=arr('miss'), last_track=str(data.get('last_track', '')),
                    updates=int(data.get('updates', 0)), history=list(data.get('history', [])))
 
 
@@ -291,6 +300,24 @@ def model_update(state: ModelLawState, settings: LawSettings, layer: int, y: np.
         state.k_carried = 0.0
     state.offset = _finite(float(np.mean(y[ok] - state.k_own * own[ok]
                                          - state.k_carried * carried[ok])), state.offset or 0.0)
+    # what the model misses, voxel by voxel: each map's residual, averaged over the layers
+    # with weight miss_gain (the maps' noise averages out; a persistent miss is followed
+    # within ~1 / miss_gain layers)
+    residual = np.full(n, np.nan)
+    residual[ok] = y[ok] - (state.offset + state.k_own * own[ok]
+                            + state.k_carried * carried[ok])
+    miss = np.asarray(state.miss, dtype=float)
+    if miss.size != n:
+        miss = np.full(n, np.nan)
+    # a residual is averaged only with those of the same path (the prism's layers); a new
+    # path's (the half ellipsoid's rotation) replaces the estimate
+    same = state.last_track == model.track_hash
+    known = ok & np.isfinite(miss) & same
+    fresh = ok & ~known
+    miss[known] += settings.miss_gain * (residual[known] - miss[known])
+    miss[fresh] = residual[fresh]
+    state.miss = miss.tolist()
+    state.last_track = model.track_hash
     state.last_map = [float(v) if k else math.nan for v, k in zip(y, ok)]
     state.last_own = own.tolist()
     state.last_carried = carried.tolist()
@@ -307,9 +334,7 @@ def model_update(state: ModelLawState, settings: LawSettings, layer: int, y: np.
     free = np.flatnonzero(model_next.measured)
     if free.size == 0:
         return ModelUpdate(target, False, note + '; next layer scans no voxel, table kept')
-    # what the model missed on this layer, voxel by voxel, carried to the same voxels
-    miss = np.zeros(n)
-    miss[ok] = y[ok] - (state.offset + state.k_own * own[ok] + state.k_carried * carried[ok])
+    miss = np.nan_to_num(np.asarray(state.miss, dtype=float), nan=0.0)
     gain = (state.k_own * np.asarray(model_next.own.todense())
             + state.k_carried * model_next.carried)[np.ix_(free, free)]
     predicted = (state.offset + state.k_own * (model_next.own @ power)

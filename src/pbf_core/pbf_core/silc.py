@@ -90,6 +90,8 @@ CONFIG_DESCRIPTIONS: Dict[str, str] = {
                           '[voxel W^2], > 0',
     'model_forgetting': 'model law: forgetting factor of the scale estimates per layer, '
                         'in (0, 1]',
+    'model_miss_gain': "model law: weight of a map's residual in the per-voxel estimate of "
+                       'what the model misses, in (0, 1] (1: the latest map alone)',
 }
 """One-line description of each :class:`SilcConfig` field (for parameter descriptors)."""
 
@@ -159,6 +161,7 @@ class SilcConfig:
     model_prior_elasticity: float = 2.0
     model_prior_weight: float = 25.0
     model_forgetting: float = 0.9
+    model_miss_gain: float = 0.5
 
     def __post_init__(self) -> None:
         """Validate and normalise the fields."""
@@ -214,17 +217,19 @@ class SilcConfig:
             if not _is_number(value) or not math.isfinite(value) or value <= 0:
                 raise ValueError(f'{name} must be a finite number > 0, got {value!r}')
             setf(name, float(value))
-        fg = self.model_forgetting
-        if not _is_number(fg) or not 0 < fg <= 1:
-            raise ValueError(f'model_forgetting must be in (0, 1], got {fg!r}')
-        setf('model_forgetting', float(fg))
+        for name in ('model_forgetting', 'model_miss_gain'):
+            value = getattr(self, name)
+            if not _is_number(value) or not 0 < value <= 1:
+                raise ValueError(f'{name} must be in (0, 1], got {value!r}')
+            setf(name, float(value))
 
     def law_settings(self) -> LawSettings:
         """Return the settings of the model-based law."""
         return LawSettings(penalty=self.model_penalty, first_penalty=self.model_first_penalty,
                            prior_elasticity=self.model_prior_elasticity,
                            prior_weight=self.model_prior_weight,
-                           forgetting=self.model_forgetting, nominal_power=self.nominal_power,
+                           forgetting=self.model_forgetting,
+                           miss_gain=self.model_miss_gain, nominal_power=self.nominal_power,
                            min_power=self.min_power, max_power=self.max_power,
                            max_change=self.max_change)
 

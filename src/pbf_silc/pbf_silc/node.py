@@ -90,6 +90,8 @@ PARAMS = (
           read_only=True),
     Param('model_forgetting', 0.9, CONFIG_DESCRIPTIONS['model_forgetting'], 1e-3, 1.0,
           read_only=True),
+    Param('model_miss_gain', 0.5, CONFIG_DESCRIPTIONS['model_miss_gain'], 1e-3, 1.0,
+          read_only=True),
     Param('model_conductivity', STEEL.conductivity * 1000.0, 'model law: thermal '
           "conductivity of the control model [W/(m K)] (the model's own guess, not the "
           "plant's)", 1e-3, 1e4, read_only=True),
@@ -122,7 +124,8 @@ def silc_config(v: Mapping[str, Any]) -> SilcConfig:
         lowpass_sigma=v['lowpass_sigma'], interior_depth=v['interior_depth'], law=v['law'],
         model_penalty=v['model_penalty'], model_first_penalty=v['model_first_penalty'],
         model_prior_elasticity=v['model_prior_elasticity'],
-        model_prior_weight=v['model_prior_weight'], model_forgetting=v['model_forgetting'])
+        model_prior_weight=v['model_prior_weight'], model_forgetting=v['model_forgetting'],
+        model_miss_gain=v['model_miss_gain'])
 
 
 def planned_models(v: Mapping[str, Any]) -> 'PlannedModels':
