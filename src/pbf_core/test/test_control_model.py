@@ -4,7 +4,7 @@ from dataclasses import replace
 import math
 
 import numpy as np
-from pbf_core import control_model as cm, geometry, jobfile, plant, scanpath
+from pbf_core import control_model as cm, geometry, plant
 from pbf_core.scanpath import part_grid, ScanParams
 import pytest
 
@@ -12,7 +12,7 @@ SCAN = ScanParams(voxel_size=0.5, grid_margin=1.0)
 
 
 def _plant_config(name, bare=False):
-    """The plant node's default plant (the half ellipsoid with its demo's aperture)."""
+    """Return the plant node's default plant (the half ellipsoid with its demo's aperture)."""
     base = plant.PlantConfig(absorptivity_curve=None if bare else plant.PAPER_MACHINE_CURVE)
     scale = 12.0 if name == 'half_ellipsoid' else 1.0
     camera = replace(base.render.camera, exposure=base.render.camera.exposure * scale)
@@ -20,7 +20,7 @@ def _plant_config(name, bare=False):
 
 
 def _measured_map(part, layer, job, grid, config):
-    """The plant's open-loop map of a layer (melt-pool area per frame, averaged per voxel)."""
+    """Return the plant's open-loop map of a layer (melt-pool area, averaged per voxel)."""
     state = replace(plant.new_build(part, config), layer=layer)
     res = plant.simulate_layer(job, state, config, plant.layer_rng(0, layer))
     area = (res.frames >= 100).sum(axis=(1, 2)).astype(float)

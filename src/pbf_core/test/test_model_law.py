@@ -9,15 +9,15 @@ from pbf_core.grid import VoxelGrid
 from pbf_core.model_law import bounded_ridge
 from pbf_core.silc import SilcConfig, SilcController, SilcState
 import pytest
-import scipy.sparse as sp
 from scipy.optimize import lsq_linear
+import scipy.sparse as sp
 
 GRID = VoxelGrid(0.0, 0.0, 0.5, 12, 10)
 N = GRID.num_voxels
 
 
 def _model(seed=0, scale=1.0):
-    """A layer model: every voxel measured, carried heat from the voxel and its neighbours."""
+    """Return a layer model: every voxel measured, heat carried from it and its neighbours."""
     rng = np.random.default_rng(seed)
     b = np.zeros((N, N))
     for i in range(N):
