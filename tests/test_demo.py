@@ -624,3 +624,26 @@ def test_progress_line_shows_the_corner_given_its_width():
                                                      corner=2.0, far=8.0)
     # without the hatch there is no corner either
     assert 'corner' not in progress_line(msg, 2, 1.0, 40.0, corner=2.0)
+
+
+def test_a_model_law_build_replays_to_its_tables(tmp_path):
+    # `pbf demo --law model`: the SILC node plans each next layer, builds its control model
+    # in the background and learns the scales; a replay into a fresh SILC node (the same
+    # params.yaml) gives the recorded tables
+    import json
+    run_dir = tmp_path / 'model'
+    res = run_pbf(['demo', '--layers', '5', '--control-start', '2', '--law', 'model',
+                   '--params', str(write_params(tmp_path / 'fast.yaml')), '--out',
+                   str(run_dir)])
+    assert res.returncode == 0, res.stdout + res.stderr
+    tables = [run_files.load_power_npz(p) for _, p in run_files.list_power_npz(
+        run_dir / 'layers')]
+    assert [t.law for t in tables] == ['model'] * 5
+    assert all(t.k_own > 0 and t.k_carried >= 0 for t in tables[1:])
+    assert np.ptp(tables[-1].filled()) > 1.0                 # it learned a spatial table
+    log = (run_dir / 'logs' / 'silc.log').read_text()
+    assert 'model law: k_own' in log and 'P-type step' not in log
+    res = run_pbf(['replay', str(run_dir / 'bag'), '--out', str(tmp_path / 'replay')])
+    assert res.returncode == 0, res.stdout + res.stderr
+    report = json.loads((tmp_path / 'replay' / 'replay.json').read_text())
+    assert report['ok'] and report['largest_difference'] <= 1e-4
