@@ -1,6 +1,7 @@
 # PBF layer-to-layer spatial control: the commands users run.
 #   make demo    the closed loop on the simulated plant (prism, 30 layers, control from 10)
-#   make test    setup when needed, then every test (unit, node, lint)
+#   make test    setup when needed, then every test (unit, node, lint); prints its time
+#   make test-fast  the unit tests alone (no ROS process, no multi-layer run), in under a minute
 #   make setup   ros2_ws/.venv + colcon build of src/ into ros2_ws/install
 #   make bench   the benchmarks (JSON lines with their in-command baselines)
 #   make lint    flake8 (ament configuration), pep257, package.xml checks
@@ -13,7 +14,7 @@ SRC_FILES := $(shell find src -type f -not -path '*/__pycache__/*' -not -name '*
 IN_WS := source $(WS)/env.sh &&
 PYTEST_ARGS ?=
 
-.PHONY: setup demo test bench lint clean
+.PHONY: setup demo test test-fast bench lint clean
 
 setup: $(BUILD_STAMP)
 
@@ -27,8 +28,15 @@ $(BUILD_STAMP): $(VENV_STAMP) $(SRC_FILES)
 demo: setup
 	$(IN_WS) pbf demo
 
-test: setup
-	$(IN_WS) python -m pytest src/*/test tests $(PYTEST_ARGS)
+test:
+	@start=$$(date +%s); status=0; \
+	$(MAKE) --no-print-directory setup && \
+	$(IN_WS) python -m pytest src/*/test tests $(PYTEST_ARGS) || status=$$?; \
+	echo "make test: $$(( $$(date +%s) - start )) s in all (set-up and tests)"; exit $$status
+
+test-fast: setup
+	$(IN_WS) python -m pytest src/*/test tests -m 'not ros and not slow and not linter' \
+	  $(PYTEST_ARGS)
 
 bench: setup
 	$(IN_WS) python bench/run.py

@@ -226,6 +226,8 @@ def summarize_run(run_dir: PathLike, reference: Optional[float] = None,
         ``hatch_angle``, ``corner_far_side`` (:func:`far_side`, null without the part),
         ``controlled``, ``has_power_table``, ``gamma`` (the learning gain that made the
         layer's power table, from its file; null without one or in a file without it),
+        ``law``, ``k_own`` and ``k_carried`` (the law that made the table and, for the
+        model law, its scales [px/W, px/K]; null without them),
         ``samples_received``, ``samples_expected`` and the keys of
         :func:`layer_metrics`, power included, plus ``within_10pct_<region>``)
         and ``totals`` (over the window: pooled ``rms_error`` and
@@ -257,6 +259,11 @@ def summarize_run(run_dir: PathLike, reference: Optional[float] = None,
             'controlled': start is not None and layer >= start,
             'has_power_table': layer in run.powers,
             'gamma': _finite_or_none(run.powers[layer].gamma) if layer in run.powers else None,
+            'law': run.powers[layer].law if layer in run.powers else None,
+            'k_own': (_finite_or_none(run.powers[layer].k_own) if layer in run.powers
+                      else None),
+            'k_carried': (_finite_or_none(run.powers[layer].k_carried) if layer in run.powers
+                          else None),
             'samples_received': int(m.samples_received),
             'samples_expected': int(m.samples_expected),
         }

@@ -297,8 +297,9 @@ def add_parser(sub) -> None:
                        'learning gains, against the open loop')
     p.add_argument('--gamma', default='0.2', help='learning gains [W/px], comma-separated '
                    '(0.2), of the P-type law')
-    p.add_argument('--law', dest='laws', default='p', help="learning laws, comma-separated: p (the paper's "
-                   'P-type, for each --gamma), model (the model-based law); default p')
+    p.add_argument('--law', dest='laws', default='p',
+                   help="learning laws, comma-separated: p (the paper's P-type, for each "
+                   '--gamma), model (the model-based law); default p')
     p.add_argument('--part', help='prism (default), half_ellipsoid or an STL file')
     p.add_argument('--layers', type=int, help='layers to build (prism: 30)')
     p.add_argument('--control-start', type=int, help='first controlled layer (10)')
