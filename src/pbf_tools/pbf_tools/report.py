@@ -20,6 +20,11 @@
 ``avg_all.png`` / ``avg_edge.png`` (Fig. DataAvgAll, DataAvgEdg)
     layer average of all outputs and of the edge outputs, this run (red)
     against the compared run (black).
+``law_scales.png`` (a run of the model-based law)
+    the scales the law learned from the maps, ``k_own`` and ``k_carried``, against layer.
+
+Plots against layer mark the control start with the run's learning law and the first
+layer of every gain set while the build ran.
 
 Regions are those of :mod:`pbf_core.regions`, computed per layer from that
 layer's map. The compared run's errors are measured against *this* run's
@@ -50,6 +55,7 @@ _REGION_LABELS = {'all': 'all part voxels', 'interior': 'interior', 'edge': 'edg
 _REGION_COLOURS = {'all': 'tab:grey', 'interior': 'tab:blue', 'edge': 'tab:red',
                    'short': 'tab:orange', 'corner': 'tab:purple'}
 _DPI = 110
+_LAW_LABELS = {'p': 'P-type law', 'model': 'model-based law'}
 
 PathLike = Union[str, Path]
 
@@ -84,6 +90,21 @@ class _Run:
         ref = self.summary['reference']
         err = np.where(part, y - ref, np.nan) if ref is not None else np.full(shape, np.nan)
         return power, err
+
+
+def _law(run: _Run) -> str:
+    """Return the run's learning law (``'p'`` or ``'model'``; its params.yaml's silc law)."""
+    return str(run.data.config.node_values('silc').get('law', 'p'))
+
+
+def law_history(run_dir: PathLike) -> List[Dict[str, Any]]:
+    """Return the model law's per-map scales saved in ``RUN/silc_state`` (empty if none)."""
+    from pbf_core.silc import SilcState, STATE_FILENAME
+    path = Path(run_dir) / 'silc_state' / STATE_FILENAME
+    try:
+        return list(SilcState.load(path).law.history)
+    except (OSError, ValueError, KeyError):
+        return []
 
 
 def _num(value: Any) -> float:
@@ -181,8 +202,9 @@ def _mark_start(ax, run: _Run) -> None:
     """Mark the control start and, when the gain was changed live, each new gain's first layer."""
     start = run.data.control_start
     if start is not None:
+        law = _law(run)
         ax.axvline(start, color='k', linestyle=':', linewidth=1.0,
-                   label=f'control start (layer {start})')
+                   label=f'control start (layer {start}, {_LAW_LABELS.get(law, law)})')
     for gamma, first, _ in gamma_changes(run.summary)[1:]:
         # the first layer built with a table of the new gain (its map shows the effect)
         ax.axvline(first, color='0.45', linestyle='--', linewidth=1.0,
@@ -299,6 +321,30 @@ def _gain_figure(run: _Run, unit: str, path: Path) -> Path:
     return path
 
 
+def _law_figure(run: _Run, history: List[Dict[str, Any]], path: Path) -> Path:
+    """Plot the model law's learned scales against layer (axes px/W, px per model unit)."""
+    fig = Figure(figsize=(7.0, 3.6), dpi=_DPI)
+    ax = fig.subplots()
+    layers = [h['layer'] for h in history]
+    own = [_num(h.get('k_own')) for h in history]
+    carried = [_num(h.get('k_carried')) for h in history]
+    ax.plot(layers, own, marker='.', color='tab:blue', label='k_own [px/W]')
+    ax.set_ylabel('k_own [px/W]', color='tab:blue')
+    right = ax.twinx()
+    right.plot(layers, carried, marker='.', color='tab:orange', label='k_carried')
+    right.set_ylabel('k_carried [px per model unit]', color='tab:orange')
+    _mark_start(ax, run)
+    ax.set_xlabel('layer (of the map)')
+    ax.set_title('Scales the model-based law learned from the maps')
+    ax.grid(alpha=0.3)
+    handles = ax.get_legend_handles_labels()
+    more = right.get_legend_handles_labels()
+    ax.legend(handles[0] + more[0], handles[1] + more[1], fontsize=7, loc='best')
+    fig.tight_layout()
+    fig.savefig(path)
+    return path
+
+
 # --------------------------------------------------------------------------- html
 
 
@@ -371,6 +417,16 @@ def _key_numbers(runs: List[_Run]) -> List[Tuple[str, str]]:
              ('mean |edge average - y_d| (window)', _fmt(t['mean_abs_edge_error'])),
              ('last layer: edge / interior power [W]',
               f"{_fmt(t['final_u_edge'])} / {_fmt(t['final_u_interior'])}")]
+    law = _law(main)
+    if law == 'model':
+        history = law_history(main.data.run_dir)
+        last = history[-1] if history else {}
+        text = 'model-based' + ('' if not last else (
+            f", last scales (map of layer {last['layer']}): k_own {_fmt(last.get('k_own'))} "
+            f"px/W, k_carried {_fmt(last.get('k_carried'))}"))
+    else:
+        text = f'P-type, gamma {_fmt(main.data.config.gamma)}'
+    rows.append(('learning law', text))
     gammas = _gains_of(main)
     changed = gamma_changes(main.summary)
     if changed:
@@ -509,6 +565,12 @@ def render_report(run_dir: PathLike, compare_dir: Optional[PathLike] = None,
     _average_figure(runs, 'y_edge', 'Average of edge outputs in each layer', unit,
                     out / 'avg_edge.png')
     figures.append(('avg_edge.png', 'Layer average of the edge outputs'))
+    history = law_history(main.data.run_dir) if _law(main) == 'model' else []
+    if history:
+        _law_figure(main, history, out / 'law_scales.png')
+        figures.append(('law_scales.png', 'The scales of the model-based law against layer: '
+                        "k_own, the melt-pool size per watt of the voxel's own power, and "
+                        'k_carried, per unit of the heat carried from earlier inputs'))
     _gain_figure(main, unit, out / 'gain_seen.png')
     figures.append(('gain_seen.png', 'Region mean size against region mean power, one point '
                     'per layer from the last nominal one: the slope is the gain the controller '

@@ -184,5 +184,36 @@ def test_a_gain_changed_during_the_build_is_shown(runs, tmp_path):
     ax = Figure().subplots()
     report._mark_start(ax, report._Run(changed))
     lines = {line.get_label(): line.get_xdata() for line in ax.get_lines()}
-    assert list(lines) == ['control start (layer 3)', 'gamma 0.3 (tables from layer 6)']
+    assert list(lines) == ['control start (layer 3, P-type law)',
+                           'gamma 0.3 (tables from layer 6)']
     assert list(lines['gamma 0.3 (tables from layer 6)']) == [6, 6]
+
+
+def test_a_model_law_run_shows_its_law_and_learned_scales(tmp_path):
+    from pbf_core.model_law import ModelLawState
+    from pbf_core.silc import SilcState, STATE_FILENAME
+    run = make_run(tmp_path, 'model', True)
+    params = yaml.safe_load((run / 'params.yaml').read_text())
+    params['silc']['law'] = 'model'
+    (run / 'params.yaml').write_text(yaml.safe_dump(params))
+    history = [{'layer': layer, 'k_own': 0.3 + 0.02 * k, 'k_carried': 1.5 - 0.1 * k,
+                'offset': 2.0, 'fit_r': 0.9, 'predicted_rms': None}
+               for k, layer in enumerate(range(START - 1, NUM_LAYERS))]
+    (run / 'silc_state').mkdir()
+    SilcState(law=ModelLawState(k_own=history[-1]['k_own'], history=history)).save(
+        run / 'silc_state' / STATE_FILENAME)
+    text = report.render_report(run).read_text()
+    assert report.law_history(run) == history
+    assert ('learning law</th><td>model-based, last scales (map of layer 7): k_own 0.4 px/W, '
+            'k_carried 1') in text
+    assert 'src="law_scales.png"' in text
+    assert_not_blank(run / 'report' / 'law_scales.png')
+    from matplotlib.figure import Figure
+    ax = Figure().subplots()
+    report._mark_start(ax, report._Run(run))
+    assert [line.get_label() for line in ax.get_lines()] == [
+        'control start (layer 3, model-based law)']
+    # a P-type run has neither the figure nor the scales
+    closed = make_run(tmp_path, 'p', True)
+    text = report.render_report(closed).read_text()
+    assert 'learning law</th><td>P-type, gamma 0.2' in text and 'law_scales' not in text
