@@ -964,10 +964,13 @@ def _engine_rates(model: ThermalModel):
     # fast: the planes whose limit is below the period (they take the reference's
     # sub-steps) and the plane under them; medium: the planes below, one step a period
     # (each within its limit). The buffer plane keeps the coarser step away from the heated
-    # planes: background errors of ~1 K at the hottest spots against ~6 K without it.
+    # planes: background errors of ~1 K at the hottest spots against ~6 K without it. A
+    # period within every plane's limit (a fast camera: 20 kHz) makes every plane fast,
+    # one step a period, as the reference steps (the deposits and the current track's heat
+    # are in the fast planes).
     dt = model.dt * (1 - 1e-9)
     need = np.flatnonzero(plane_lim < dt)
-    kf = max(0, int(need.min()) - 1) if need.size else n_l
+    kf = max(0, int(need.min()) - 1) if need.size else 0
     limits = np.array([plane_lim[kf:].min() if kf < n_l else np.inf,
                        plane_lim[:kf].min() if kf > 0 else np.inf])
     out = (rates, kf + 1, limits)

@@ -54,6 +54,27 @@ def test_two_rate_engine_stays_within_its_bounds(name, layer):
     assert np.all(fast.state >= 0)
 
 
+def test_a_fast_camera_steps_every_cell_once_a_period_as_the_reference():
+    # at 20 kHz every cell of the graded window is within its positivity limit in a period:
+    # the engine then takes one step a period everywhere, the reference's own steps, and
+    # keeps the deposits and the current track's heat (a block's layer, 1000 frames)
+    part = geometry.Part(name='block', num_layers=4, layer_thickness=0.04, hatch_angle=0.0,
+                         layer_rotation=0.0, footprint=(0.0, 0.0, 2.0, 2.0),
+                         section_at=lambda z: box(0.0, 0.0, 2.0, 2.0))
+    plan = scanpath.plan_layer(part, 0, scanpath.ScanParams(sample_rate=20000.0))
+    job = jobfile.build_job(plan, np.full(plan.num_voxels, np.nan), nominal_power=250.0)
+    out = {}
+    for engine in ('reference', 'fast'):
+        cfg = plant.PlantConfig(engine=engine, sample_rate=20000.0)
+        out[engine] = plant.simulate_layer(job, plant.new_build(part, cfg), cfg,
+                                           plant.layer_rng(0, 0), rd.FrameRenderer(cfg.render))
+    ref, fast = out['reference'], out['fast']
+    assert ref.num_samples == 1000 and ref.background.max() > 500.0
+    np.testing.assert_allclose(fast.background, ref.background, rtol=0,
+                               atol=1e-5 * ref.background.max())
+    np.testing.assert_allclose(fast.state, ref.state, rtol=0, atol=1e-5 * ref.state.max())
+
+
 def test_engine_conserves_heat_and_stays_positive():
     # adiabatic faces everywhere: after the deposits and a laser-off time, the window holds
     # exactly the energy the sources put in (two groups of cells exchanging heat)
