@@ -2,7 +2,9 @@
 # SPDX-License-Identifier: Apache-2.0
 """``pbf plan``, ``pbf job inspect``, ``pbf analyze`` and ``pbf plant-curve``."""
 
+import io
 import json
+import math
 from pathlib import Path
 import subprocess
 import sys
@@ -91,16 +93,112 @@ def test_job_inspect_third_party_fixture():
     assert any('SegStyle' in p for p in info['problems'])
 
 
-def test_analyze_prism_full_row_rank():
-    res = pbf('analyze', '--part', 'prism', '--layer', '0', '--json', timeout=600)
+def pbf_here(capsys, *args: str):
+    """Run ``pbf`` in this process (no interpreter start-up): ``(exit code, stdout, stderr)``."""
+    from pbf_tools import cli
+    capsys.readouterr()
+    rc = cli.main(list(args))
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+def one_line_error_here(capsys, *args: str) -> None:
+    rc, _, err = pbf_here(capsys, *args)
+    assert rc != 0 and len(err.strip().splitlines()) == 1, err
+
+
+def test_analyze_prism_layer_on_the_control_model():
+    # the demo's grid (0.5 mm voxels): 220 voxels visited, all measured, G_s of full rank;
+    # D_L within the model's reach only, so the Eq. D_remark ratio is a number; the layer's
+    # models build and check within the 10 s asked, in CPU time (~0.8 s unloaded), which a
+    # loaded machine does not stretch
+    res = pbf('analyze', '--part', 'prism', '--layer', '12', '--json', timeout=300)
     assert res.returncode == 0, res.stderr
+    assert 'pbf analyze: prism layer 12, control model, 2000 Hz' in res.stderr
     info = json.loads(res.stdout)
-    for key in ('num_samples', 'num_voxels', 'empty_voxels', 'rank_G_s', 'G_s_full_row_rank',
-                'D_L_diagonally_dominant', 'D_L_dominance_margin', 'G_s_diagonally_dominant',
-                'G_s_dominance_margin', 'worst_adjacent_ratio', 'theorem3_holds'):
-        assert key in info
-    assert info['G_s_full_row_rank'] and info['rank_G_s'] == info['num_voxels']
+    assert info['model'] == 'control' and 0 < info['cpu_seconds'] < 10.0
+    assert 0 < info['control_model_build_s'] <= info['seconds']
     assert info['num_samples'] == 1255 and info['empty_voxels'] == 0
+    assert info['G_s_full_row_rank'] and info['rank_G_s'] == info['num_voxels'] == 220
+    assert info['theorem1_holds']
+    ratio = info['worst_adjacent_ratio']
+    assert isinstance(ratio, float) and math.isfinite(ratio) and ratio > 0
+    assert info['adjacent_pairs'] > 100_000
+    assert info['adjacent_pairs'] + info['adjacent_pairs_skipped'] == 1255 * 1254 // 2
+    assert 0 < info['adjacent_share_below_half'] < 1
+    assert info['D_L_MB'] == pytest.approx(info['D_L_nnz'] * 12e-6, rel=0.01)
+    # Theorem 3's other conditions (D_L >= 0, forward P, average Q) hold by construction
+    assert info['theorem3_holds'] == info['D_L_diagonally_dominant']
+    # the control model knows where the layer runs hot: its carried heat per watt spreads
+    # over the voxels (edges, turnarounds and short tracks several times the interior's)
+    carried = info['carried_K_per_W']
+    assert carried['max'] > 3 * carried['median'] > 3 * carried['min'] > 0
+    assert carried['relative_sd'] > 0.3
+
+
+def test_analyze_keeps_the_papers_fd_model(capsys):
+    # a small layer (the half ellipsoid's 97th, 93 samples): the same samples, voxels and
+    # rank with both models; the FD model's truncated D_L has zeros beside non-zero entries,
+    # an infinite ratio (null), where the control model compares the pairs it reaches
+    runs = {}
+    for model in ('fd', 'control'):
+        rc, out, err = pbf_here(capsys, 'analyze', '--part', 'half_ellipsoid', '--layer',
+                                '97', '--model', model, '--json')
+        assert rc == 0, err
+        runs[model] = json.loads(out)
+    fd, control = runs['fd'], runs['control']
+    for key in ('num_samples', 'num_voxels', 'rank_G_s', 'empty_voxels'):
+        assert fd[key] == control[key], key
+    assert fd['num_samples'] == 93 and fd['G_s_full_row_rank']
+    assert fd['model'] == 'fd' and fd['window_layers'] == 3 and 'D_L_error_bound' in fd
+    assert fd['worst_adjacent_ratio'] is None
+    for info in (fd, control):
+        assert info['adjacent_pairs'] + info['adjacent_pairs_skipped'] == 93 * 92 // 2
+    assert math.isfinite(control['worst_adjacent_ratio'])
+    assert control['adjacent_pairs'] < fd['adjacent_pairs']
+
+
+@pytest.fixture(scope='module')
+def model_law_run(tmp_path_factory):
+    """Run 6 prism layers of the model law from layer 4 (pbf tune's loop)."""
+    from pbf_core.run_config import RunConfig
+    from pbf_tools import tune
+    out = tmp_path_factory.mktemp('analyze_run') / 'run'
+    config = RunConfig.from_mapping({'run': {'layers': 6, 'control_start': 4},
+                                     'silc': {'law': 'model'}}, part='prism', check=True)
+    tune.run_offline(config, out, 'model law', out=io.StringIO())
+    return out
+
+
+def test_analyze_run_fits_the_controllers_model_to_its_maps(model_law_run, capsys):
+    from pbf_core import run_files
+    # an open-loop layer: the model's carried heat predicts where the map runs hot
+    rc, out, err = pbf_here(capsys, 'analyze', '--run', str(model_law_run), '--layer', '3',
+                            '--json')
+    assert rc == 0, err
+    info = json.loads(out)
+    fit = info['fit']
+    assert info['run'] == str(model_law_run.resolve()) and info['rank_G_s'] == 220
+    assert fit['law'] == 'model' and fit['power'] == 'power_3.npz' and fit['voxels'] == 220
+    assert fit['correlation'] >= 0.8
+    assert fit['k_own_px_per_W'] is None and fit['k_carried_px_per_K'] > 0
+    assert 0 < fit['rms_residual_px'] < fit['map_sd_px']
+    # a controlled layer, as text: its powers vary, so the own scale is fitted too; beside
+    # it the scales the run's law had learned from the same map (the next table's file)
+    rc, out, err = pbf_here(capsys, 'analyze', '--run', str(model_law_run), '--layer', '5')
+    assert rc == 0, err
+    lines = dict(line.split(None, 1) for line in out.splitlines())
+    assert lines['rank_G_s'] == '220' and lines['model'] == 'control'
+    assert lines['fit.power'] == 'power_5.npz' and lines['fit.k_own_px_per_W'] != 'None'
+    table = run_files.load_power_npz(model_law_run / 'layers' / 'power_6.npz')
+    assert float(lines['fit.law_k_carried_px_per_K']) == pytest.approx(table.k_carried)
+    # bad arguments: one line each
+    for args in (('--layer', '7'), ('--layer', '3', '--model', 'fd')):
+        one_line_error_here(capsys, 'analyze', '--run', str(model_law_run), *args)
+    for run in (model_law_run / 'layers', model_law_run / 'missing'):
+        one_line_error_here(capsys, 'analyze', '--run', str(run), '--layer', '3')
+    for args in (('--radius', '0'), ('--horizon', '-1'), ('--floor', '1')):
+        one_line_error_here(capsys, 'analyze', '--part', 'prism', *args)
 
 
 def test_bad_arguments_and_files(tmp_path):

@@ -48,8 +48,9 @@ from .operators import average_operator, lookup_operator
 from .scanpath import sample_sets_from_voxels
 from .thermal import Material, STEEL
 
-__all__ = ['ModelConfig', 'LayerControlModel', 'PlannedModels', 'layer_model',
-           'impulse_response', 'model_cache_clear']
+__all__ = ['REACH_FLOOR', 'LayerControlModel', 'ModelConfig', 'PlannedModels',
+           'SampleResponse', 'impulse_response', 'layer_model', 'model_cache_clear',
+           'sample_response']
 
 
 @dataclass(frozen=True)
@@ -158,10 +159,11 @@ CACHE_SIZE = 128
 """Models kept in memory (a 100-layer build with every layer's own path fits)."""
 
 
-def model_cache_clear() -> None:
-    """Forget the cached models and impulse responses."""
+def model_cache_clear(impulses: bool = True) -> None:
+    """Forget the cached models and (``impulses``) the impulse responses."""
     with _CACHE_LOCK:
-        _IMPULSES.clear()
+        if impulses:
+            _IMPULSES.clear()
         _MODELS.clear()
 
 
@@ -208,54 +210,125 @@ def impulse_response(config: plant.PlantConfig, layer_thickness: float, lags: in
 
 
 @nb.njit(cache=True, nogil=True)
-def _pair_kernel(g, spacing, frame_pos, frame_time, frame_track, frame_voxel, sub_pos,
-                 sub_track, start_time, dt, power_voxel, inv_count, radius, out):
-    """Add ``D_c[k, m] / |S_i|`` of every frame and earlier deposit into ``out[i, j]``."""
+def _deposit_rise(g, spacing, px, py, tau, sub_pos, sub_track, m, skip_track, r2):
+    """Rise [K/W] at ``(px, py)``, ``tau`` periods after interval ``m``'s deposit began.
+
+    The mean over the deposit's sub-positions of the impulse response ``g``, bilinear in
+    space and linear in the lag; sub-positions on track ``skip_track`` (none: -1), farther
+    than ``sqrt(r2)`` or outside ``g``'s square are left out.
+    """
     n_lags = g.shape[0]
     reach = (g.shape[1] - 1) // 2
-    n_frames = frame_pos.shape[0]
     m_sub = sub_pos.shape[1]
+    lag = max(tau - 1.0, 0.0)
+    l0 = int(lag)
+    f = lag - l0
+    l1 = min(l0 + 1, n_lags - 1)
+    acc = 0.0
+    for s in range(m_sub):
+        if sub_track[m, s] == skip_track:
+            continue
+        dx = px - sub_pos[m, s, 0]
+        dy = py - sub_pos[m, s, 1]
+        if dx * dx + dy * dy > r2:
+            continue
+        # bilinear between the element centres around the offset
+        fx = dx / spacing + reach
+        fy = dy / spacing + reach
+        ix = int(math.floor(fx))
+        iy = int(math.floor(fy))
+        if ix < 0 or iy < 0 or ix >= 2 * reach or iy >= 2 * reach:
+            continue
+        tx = fx - ix
+        ty = fy - iy
+        v0 = ((1 - tx) * (1 - ty) * g[l0, iy, ix] + tx * (1 - ty) * g[l0, iy, ix + 1]
+              + (1 - tx) * ty * g[l0, iy + 1, ix] + tx * ty * g[l0, iy + 1, ix + 1])
+        v1 = ((1 - tx) * (1 - ty) * g[l1, iy, ix] + tx * (1 - ty) * g[l1, iy, ix + 1]
+              + (1 - tx) * ty * g[l1, iy + 1, ix] + tx * ty * g[l1, iy + 1, ix + 1])
+        acc += (1 - f) * v0 + f * v1
+    return acc / m_sub
+
+
+@nb.njit(cache=True, nogil=True)
+def _first_deposit(frame_time, start_time, k, dt, n_lags):
+    """Earliest interval whose deposit began at most ``n_lags`` periods before frame ``k``.
+
+    ``k + 1`` (none) when even interval ``k``'s began earlier.
+    """
+    if (frame_time[k] - start_time[k]) / dt > n_lags:
+        return k + 1
+    m = k
+    while m > 0 and (frame_time[k] - start_time[m - 1]) / dt <= n_lags:
+        m -= 1
+    return m
+
+
+@nb.njit(cache=True, nogil=True)
+def _pair_kernel(g, spacing, frame_pos, frame_time, frame_track, frame_voxel, sub_pos,
+                 sub_track, start_time, dt, power_voxel, inv_count, radius, out):
+    """Add ``D_c[k, m] / |S_i|`` of every frame and earlier deposit into ``out[i, j]``.
+
+    ``D_c`` leaves out the deposits on frame ``k``'s own track.
+    """
     r2 = radius * radius
-    for k in range(n_frames):
+    for k in range(frame_pos.shape[0]):
         i = frame_voxel[k]
         if i < 0:
             continue
-        px, py = frame_pos[k, 0], frame_pos[k, 1]
-        m = k
-        while m >= 0:
-            tau = (frame_time[k] - start_time[m]) / dt        # periods since m's deposit began
-            if tau > n_lags:
-                break
+        for m in range(k, _first_deposit(frame_time, start_time, k, dt, g.shape[0]) - 1, -1):
             j = power_voxel[m]
-            if j >= 0 and tau >= 1.0:
-                lag = tau - 1.0
-                l0 = int(lag)
-                f = lag - l0
-                l1 = min(l0 + 1, n_lags - 1)
-                acc = 0.0
-                for s in range(m_sub):
-                    if sub_track[m, s] == frame_track[k]:
-                        continue
-                    dx = px - sub_pos[m, s, 0]
-                    dy = py - sub_pos[m, s, 1]
-                    if dx * dx + dy * dy > r2:
-                        continue
-                    # bilinear between the element centres around the offset
-                    fx = dx / spacing + reach
-                    fy = dy / spacing + reach
-                    ix = int(math.floor(fx))
-                    iy = int(math.floor(fy))
-                    if ix < 0 or iy < 0 or ix >= 2 * reach or iy >= 2 * reach:
-                        continue
-                    tx = fx - ix
-                    ty = fy - iy
-                    v0 = ((1 - tx) * (1 - ty) * g[l0, iy, ix] + tx * (1 - ty) * g[l0, iy, ix + 1]
-                          + (1 - tx) * ty * g[l0, iy + 1, ix] + tx * ty * g[l0, iy + 1, ix + 1])
-                    v1 = ((1 - tx) * (1 - ty) * g[l1, iy, ix] + tx * (1 - ty) * g[l1, iy, ix + 1]
-                          + (1 - tx) * ty * g[l1, iy + 1, ix] + tx * ty * g[l1, iy + 1, ix + 1])
-                    acc += (1 - f) * v0 + f * v1
-                out[i, j] += acc / m_sub * inv_count[i]
-            m -= 1
+            if j >= 0:
+                out[i, j] += inv_count[i] * _deposit_rise(
+                    g, spacing, frame_pos[k, 0], frame_pos[k, 1],
+                    (frame_time[k] - start_time[m]) / dt, sub_pos, sub_track, m,
+                    frame_track[k], r2)
+
+
+@nb.njit(cache=True, nogil=True)
+def _sample_kernel(g, spacing, frame_pos, frame_time, sub_pos, sub_track, start_time, dt,
+                   radius, floor):
+    """``D_L`` of the frames as CSR ``(indptr, indices, data)``: the pairs within reach.
+
+    ``D_L[k, m]`` is the rise at frame ``k``'s spot and instant from interval ``m``'s
+    deposit, ``m <= k``, the frame's own track included; kept when positive and at least
+    ``floor`` times the frame's own deposit's ``D_L[k, k]``. Columns ascend within a row.
+    """
+    r2 = radius * radius
+    n = frame_pos.shape[0]
+    indptr = np.zeros(n + 1, np.int64)
+    cap = max(1024, n * 16)
+    cols = np.empty(cap, np.int64)
+    vals = np.empty(cap, np.float64)
+    row_c = np.empty(g.shape[0] + 2, np.int64)
+    row_v = np.empty(g.shape[0] + 2, np.float64)
+    at = 0
+    for k in range(n):
+        got = 0
+        least = 0.0
+        for m in range(k, _first_deposit(frame_time, start_time, k, dt, g.shape[0]) - 1, -1):
+            v = _deposit_rise(g, spacing, frame_pos[k, 0], frame_pos[k, 1],
+                              (frame_time[k] - start_time[m]) / dt, sub_pos, sub_track, m,
+                              -1, r2)
+            if m == k:
+                least = floor * v
+            if v > 0.0 and v >= least:
+                row_c[got] = m
+                row_v[got] = v
+                got += 1
+        if at + got > cap:
+            cap = max(2 * cap, at + got)
+            grown_c = np.empty(cap, np.int64)
+            grown_v = np.empty(cap, np.float64)
+            grown_c[:at] = cols[:at]
+            grown_v[:at] = vals[:at]
+            cols = grown_c
+            vals = grown_v
+        for q in range(got):                  # ascending columns
+            cols[at + q] = row_c[got - 1 - q]
+            vals[at + q] = row_v[got - 1 - q]
+        at += got
+        indptr[k + 1] = at
+    return indptr, cols[:at].copy(), vals[:at].copy()
 
 
 def _track_hash(inp: plant.LayerInputs) -> str:
@@ -274,6 +347,21 @@ def _path_hash(inp: plant.LayerInputs, mask: np.ndarray, grid: VoxelGrid,
     h.update(repr((inp.velocity, grid.to_dict(), config.sample_rate, config.sampling,
                    model_config, layer_thickness, tuple(origin))).encode())
     return h.hexdigest()
+
+
+def _pair_inputs(inp: plant.LayerInputs, pc: plant.PlantConfig, layer_thickness: float,
+                 radius: float, horizon: float):
+    """``(g, end, start, dt)`` of the pair kernels: impulse response and interval timing.
+
+    ``end[k]`` is frame ``k``'s instant, ``start[k]`` when interval ``k`` begins [s].
+    """
+    dt = 1.0 / pc.sample_rate
+    lags = max(2, int(math.ceil(horizon / dt)))
+    reach = max(2, int(math.ceil(radius / pc.mesh_size)) + 1)
+    g = impulse_response(pc, layer_thickness, lags, reach)
+    end = np.cumsum(dt + np.asarray(inp.idle, float))
+    start = np.concatenate([[0.0], end[:-1]])
+    return g, end, start, dt
 
 
 def layer_model(part: Part, layer: int, job: jobfile.ScanJob, grid: VoxelGrid,
@@ -333,12 +421,8 @@ def layer_model(part: Part, layer: int, job: jobfile.ScanJob, grid: VoxelGrid,
     # row sums: the window's carried heat at 1 W everywhere (edges, plate, delays)
     b1 = q @ plant.carried_heat(job, state, pc).background
     # how each row is shared: the interior impulse response between frames and deposits
-    dt = 1.0 / pc.sample_rate
-    lags = max(2, int(math.ceil(config.horizon / dt)))
-    reach = max(2, int(math.ceil(config.radius / pc.mesh_size)) + 1)
-    g = impulse_response(pc, part.layer_thickness, lags, reach)
-    end = np.cumsum(dt + np.asarray(inp.idle, float))          # instant of frame k
-    start = np.concatenate([[0.0], end[:-1]])                   # interval k begins
+    g, end, start, dt = _pair_inputs(inp, pc, part.layer_thickness, config.radius,
+                                     config.horizon)
     power_voxel = np.full(n_t, -1, np.int64)
     rows, cols = p.nonzero()
     power_voxel[rows] = cols
@@ -363,6 +447,96 @@ def _remember(key: str, model: LayerControlModel) -> LayerControlModel:
         while len(_MODELS) > CACHE_SIZE:
             _MODELS.popitem(last=False)
     return model
+
+
+REACH_FLOOR = 1e-6
+"""Relative floor of the sample-level ``D_L``: what it leaves out is ~3e-7 of its sum."""
+
+
+@dataclass(frozen=True)
+class SampleResponse:
+    """The control model's sample-level ``D_L`` of one layer's planned job.
+
+    ``d_l[r, c]`` [K/W] is the rise at frame ``r``'s spot ``p(r + 1)`` at its instant from
+    interval ``c``'s deposit (1 W held over its mark time at the deposit's sub-positions),
+    ``c <= r``, the frame's own track included: the model's interior impulse response
+    (all-solid window) between the pair, as :func:`layer_model` shares the rows of ``B``.
+    The model reaches the pairs within ``radius`` and ``horizon`` whose rise is at least
+    ``floor`` times the frame's own deposit's ``d_l[r, r]`` (below it, the explicit scheme's
+    front and float32's underflow, down to 1e-16 of it); only those are stored, all
+    positive, so the zeros of ``d_l`` are the pairs beyond the reach.
+
+    Attributes
+    ----------
+    layer : int
+        Layer the path is of.
+    positions : numpy.ndarray
+        ``p(0..N_t)`` [mm].
+    voxels : numpy.ndarray of int64
+        Voxel of each position (-1 off the grid).
+    d_l : scipy.sparse.csr_matrix
+        ``(N_t, N_t)``, lower triangular.
+    radius, horizon, floor : float
+        The reach [mm], [s] and the relative floor.
+    build_time : float
+        Seconds the build took.
+    """
+
+    layer: int
+    positions: np.ndarray
+    voxels: np.ndarray
+    d_l: sp.csr_matrix
+    radius: float
+    horizon: float
+    floor: float
+    build_time: float
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of ``d_l`` (data, indices, row pointers)."""
+        return int(self.d_l.data.nbytes + self.d_l.indices.nbytes + self.d_l.indptr.nbytes)
+
+
+def sample_response(part: Part, layer: int, job: jobfile.ScanJob, grid: VoxelGrid,
+                    sample_rate: float, sampling: str = 'carry',
+                    config: Optional[ModelConfig] = None, radius: Optional[float] = None,
+                    horizon: Optional[float] = None, floor: float = REACH_FLOOR
+                    ) -> SampleResponse:
+    """Build the sample-level ``D_L`` of a layer's planned job (see :class:`SampleResponse`).
+
+    Parameters
+    ----------
+    part, layer, job, grid, sample_rate, sampling, config
+        As for :func:`layer_model`.
+    radius, horizon : float, optional
+        Reach [mm] and [s] of the pairs (default the config's).
+    floor : float
+        Pairs whose rise is below ``floor`` times the frame's own deposit's are beyond the
+        reach too (default :data:`REACH_FLOOR`).
+
+    Returns
+    -------
+    SampleResponse
+    """
+    t0 = time.perf_counter()
+    config = config if config is not None else ModelConfig()
+    config = replace(config, radius=config.radius if radius is None else radius,
+                     horizon=config.horizon if horizon is None else horizon)
+    pc = config.plant_config(sample_rate, sampling)
+    inp = plant.layer_inputs(job, pc)
+    n_t = inp.num_samples
+    g, end, start, dt = _pair_inputs(inp, pc, part.layer_thickness, config.radius,
+                                     config.horizon)
+    if not (isinstance(floor, (int, float)) and 0 <= floor < 1):
+        raise ValueError(f'floor must be a number in [0, 1), got {floor!r}')
+    indptr, cols, vals = _sample_kernel(g, pc.mesh_size, inp.positions[1:], end,
+                                        inp.sub_positions, inp.sub_track.astype(np.int64),
+                                        start, dt, config.radius, float(floor))
+    index = np.int32 if cols.size < 2 ** 31 else np.int64
+    d_l = sp.csr_matrix((vals, cols.astype(index), indptr.astype(index)), shape=(n_t, n_t))
+    return SampleResponse(int(layer), inp.positions, grid.voxel_of(inp.positions),
+                          d_l, config.radius, config.horizon, float(floor),
+                          time.perf_counter() - t0)
 
 
 class PlannedModels:

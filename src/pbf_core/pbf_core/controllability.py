@@ -12,7 +12,9 @@ Every check returns a small frozen result object, never a bare bool:
   average, and ``Q = R P^T`` with ``R = diag(1 / c_i)`` (the paper prints ``diag(|S_i|)``,
   see :mod:`pbf_core.operators`); it then also reports the dominance of ``G_s``.
 * :func:`adjacent_ratio` -- Eq. D_remark: ``max d_{i, j-1} / d_{i, j}`` over ``i >= j``;
-  below 1/2 it implies strict dominance of a non-negative ``D_L``.
+  below 1/2 it implies strict dominance of a non-negative ``D_L``. With ``beyond_reach=
+  'skip'`` a pair with a zero entry is no comparison (a model of finite reach stores the
+  pairs it reaches, all positive, and nothing beyond).
 
 Indices in the results are 0-based rows/columns of the matrices.
 """
@@ -20,8 +22,10 @@ Indices in the results are 0-based rows/columns of the matrices.
 from __future__ import annotations
 
 from dataclasses import dataclass
+import math
 from typing import Optional, Sequence, Tuple, Union
 
+import numba as nb
 import numpy as np
 import scipy.sparse as sp
 
@@ -316,6 +320,12 @@ class AdjacentRatioResult:
         ``(row, col)`` of ``d_{i, j}`` (0-based) at the largest ratio.
     margin : float
         ``threshold - max_ratio``.
+    pairs : int
+        Pairs compared.
+    skipped : int
+        Pairs of the lower triangle (``1 <= j <= i``) not compared.
+    share_below : float
+        Share of the compared pairs whose ratio is below ``threshold`` (NaN for none).
     """
 
     holds: bool
@@ -323,18 +333,80 @@ class AdjacentRatioResult:
     threshold: float
     worst: Tuple[int, int]
     margin: float
+    pairs: int = 0
+    skipped: int = 0
+    share_below: float = math.nan
 
 
-def adjacent_ratio(d_l: Matrix, threshold: float = 0.5) -> AdjacentRatioResult:
+@nb.njit(cache=True, nogil=True)
+def _stored_adjacent_ratios(indptr, indices, data, threshold):
+    """``(pairs, below, max, row, col)`` over stored non-zero ``d_{i, j-1}, d_{i, j}``, j <= i.
+
+    Columns sorted within each row (canonical CSR); ``(row, col)`` of ``d_{i, j}`` at the
+    largest ratio.
+    """
+    pairs = 0
+    below = 0
+    mx = -1.0
+    at_row = 0
+    at_col = 0
+    for i in range(indptr.shape[0] - 1):
+        prev_col = -2
+        prev_val = 0.0
+        for p in range(indptr[i], indptr[i + 1]):
+            j = indices[p]
+            v = data[p]
+            if j > i:
+                break
+            if v != 0.0 and prev_val != 0.0 and j == prev_col + 1:
+                ratio = prev_val / v
+                pairs += 1
+                if ratio < threshold:
+                    below += 1
+                if ratio > mx:
+                    mx = ratio
+                    at_row = i
+                    at_col = j
+            prev_col = j
+            prev_val = v
+    return pairs, below, mx, at_row, at_col
+
+
+def adjacent_ratio(d_l: Matrix, threshold: float = 0.5,
+                   beyond_reach: str = 'inf') -> AdjacentRatioResult:
     """Largest adjacent-column ratio of ``D_L`` below and on the diagonal (Eq. D_remark).
 
-    Pairs where both entries are zero are skipped; a zero ``d_{i, j}`` with a non-zero
-    ``d_{i, j-1}`` gives ``inf``.
+    Parameters
+    ----------
+    d_l : array_like or sparse
+        ``(N_t, N_t)``.
+    threshold : float
+        The remark's bound (1/2).
+    beyond_reach : {'inf', 'skip'}
+        A zero ``d_{i, j}`` beside a non-zero ``d_{i, j-1}``: ``'inf'`` counts it as an
+        infinite ratio (the definition); ``'skip'`` leaves out every pair with a zero entry,
+        for a ``D_L`` whose zeros are the pairs beyond its model's reach (radius, horizon),
+        where the model makes no comparison. Pairs with both entries zero are skipped
+        either way.
     """
+    if beyond_reach not in ('inf', 'skip'):
+        raise ValueError(f"beyond_reach must be 'inf' or 'skip', got {beyond_reach!r}")
     d = sp.csr_matrix(_square('d_l', d_l))
     n = d.shape[0]
+    lower_pairs = n * (n - 1) // 2
     if n < 2:
         return AdjacentRatioResult(True, 0.0, threshold, (0, 0), threshold)
+    if beyond_reach == 'skip':
+        if not d.has_canonical_format:          # sorted columns within each row
+            d = d.copy()
+            d.sum_duplicates()
+        pairs, below, mx, row, col = _stored_adjacent_ratios(d.indptr, d.indices, d.data,
+                                                             float(threshold))
+        if pairs == 0:
+            return AdjacentRatioResult(True, 0.0, threshold, (0, 0), threshold, 0, lower_pairs)
+        return AdjacentRatioResult(holds=mx < threshold, max_ratio=mx, threshold=threshold,
+                                   worst=(row, col), margin=threshold - mx, pairs=pairs,
+                                   skipped=lower_pairs - pairs, share_below=below / pairs)
     low = sp.tril(d, format='csr')
     shift = sp.eye(n, n, k=1, format='csr')  # (D E)[i, j] = D[i, j - 1]
     num = sp.tril(low @ shift, format='coo')
@@ -344,16 +416,21 @@ def adjacent_ratio(d_l: Matrix, threshold: float = 0.5) -> AdjacentRatioResult:
     keys_den = den.row.astype(np.int64) * n + den.col
     keys = np.union1d(keys_num[num.col >= 1], keys_den[den.col >= 1])
     if keys.size == 0:
-        return AdjacentRatioResult(True, 0.0, threshold, (0, 0), threshold)
+        return AdjacentRatioResult(True, 0.0, threshold, (0, 0), threshold, 0, lower_pairs)
     nv = np.zeros(keys.size)
     dv = np.zeros(keys.size)
     nv[np.searchsorted(keys, keys_num[num.col >= 1])] = num.data[num.col >= 1]
     dv[np.searchsorted(keys, keys_den[den.col >= 1])] = den.data[den.col >= 1]
+    both_zero = (nv == 0) & (dv == 0)       # explicit zeros of a sparse input
     with np.errstate(divide='ignore', invalid='ignore'):
         ratio = np.where(dv != 0, nv / np.where(dv != 0, dv, 1.0),
                          np.where(nv != 0, np.inf, 0.0))
     k = int(np.argmax(ratio))
     mx = float(ratio[k])
-    return AdjacentRatioResult(holds=mx < threshold, max_ratio=mx, threshold=threshold,
-                               worst=(int(keys[k] // n), int(keys[k] % n)),
-                               margin=threshold - mx)
+    compared = ~both_zero
+    pairs = int(np.count_nonzero(compared))
+    return AdjacentRatioResult(
+        holds=mx < threshold, max_ratio=mx, threshold=threshold,
+        worst=(int(keys[k] // n), int(keys[k] % n)), margin=threshold - mx, pairs=pairs,
+        skipped=lower_pairs - pairs,
+        share_below=float(np.mean(ratio[compared] < threshold)) if pairs else math.nan)

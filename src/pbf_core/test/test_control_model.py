@@ -4,7 +4,7 @@ from dataclasses import replace
 import math
 
 import numpy as np
-from pbf_core import control_model as cm, geometry, plant
+from pbf_core import control_model as cm, geometry, plant, regions
 from pbf_core.scanpath import part_grid, ScanParams
 import pytest
 
@@ -120,3 +120,66 @@ def test_model_build_is_quick():
     model = models(0)
     assert 0 < model.build_time < 1.0
     assert np.count_nonzero(model.measured) > 250
+
+
+def test_sample_level_d_l_holds_the_windows_heat_between_samples():
+    # D_L[r, c], summed over the deposits of other tracks, is the heat carried to frame r
+    # that the compiled engine simulates for the whole plant-like window at 1 W (the very
+    # quantity B's rows are scaled to): on the interior frames of prism layer 30, 0.88-1.0
+    # of it within the default reach (2 mm, 0.15 s), the rest the heat beyond it, which a
+    # wider reach takes in; D_L is lower triangular, positive where stored, with the frame's
+    # own deposit on its diagonal
+    part = geometry.prism()
+    grid = part_grid(part, 0.5, 1.0)
+    job = cm.PlannedModels(part, SCAN, grid).job(30)
+    config = cm.ModelConfig().plant_config(2000.0)
+    inp = plant.layer_inputs(job, config)
+    state = replace(plant.new_build(part, config), layer=30)
+    simulated = plant.carried_heat(job, state, config).background
+    medians = []
+    for radius, horizon in ((2.0, 0.15), (3.0, 0.3)):
+        resp = cm.sample_response(part, 30, job, grid, 2000.0, radius=radius, horizon=horizon)
+        d = resp.d_l.tocoo()
+        assert resp.d_l.shape == (1255, 1255) and np.all(d.row >= d.col)
+        assert np.all(d.data > 0) and np.all(resp.d_l.diagonal() > 0)
+        assert resp.nbytes == d.nnz * 12 + 1256 * 4
+        other = ~np.any(inp.sub_track[d.col] == inp.track[1:][d.row][:, None], axis=1)
+        carried = np.bincount(d.row[other], d.data[other], minlength=1255)
+        voxel = resp.voxels[1:]
+        measured = np.bincount(voxel, minlength=grid.num_voxels) > 0
+        interior = regions.interior_mask(measured, shape=(grid.ny, grid.nx)).ravel()[voxel]
+        ratio = carried[interior] / simulated[interior]
+        assert interior.sum() > 400 and np.all(simulated[interior] > 0)
+        assert 0.8 < ratio.min() and np.quantile(ratio, 0.05) > 0.85 and ratio.max() < 1.05
+        assert np.corrcoef(carried[interior], simulated[interior])[0, 1] > 0.97
+        medians.append(np.median(ratio))
+    assert 0.9 < medians[0] < medians[1] < 1.0
+
+
+def test_sample_level_d_l_has_the_models_reach():
+    # no pair beyond the radius or the horizon; the reach and the settings are checked
+    part = geometry.prism()
+    grid = part_grid(part, 0.5, 1.0)
+    job = cm.PlannedModels(part, SCAN, grid).job(12)
+    resp = cm.sample_response(part, 12, job, grid, 2000.0, radius=1.0, horizon=0.02)
+    d = resp.d_l.tocoo()
+    inp = plant.layer_inputs(job, cm.ModelConfig().plant_config(2000.0))
+    end = np.cumsum(1 / 2000.0 + inp.idle)
+    start = np.concatenate([[0.0], end[:-1]])
+    assert np.all(end[d.row] - start[d.col] <= 0.02 + 1e-12)
+    near = np.hypot(*(inp.positions[1:][d.row][:, None, :]
+                      - inp.sub_positions[d.col]).transpose(2, 0, 1)).min(axis=1)
+    assert np.all(near <= 1.0 + 1e-9)
+    assert resp.d_l.nnz < cm.sample_response(part, 12, job, grid, 2000.0).d_l.nnz
+    # the floor: nothing below 1e-6 of the frame's own deposit; without it the pairs at the
+    # explicit scheme's front are kept too, down to ~1e-13 of it
+    full = cm.sample_response(part, 12, job, grid, 2000.0)
+    d = full.d_l.tocoo()
+    assert np.all(d.data >= cm.REACH_FLOOR * full.d_l.diagonal()[d.row])
+    bare = cm.sample_response(part, 12, job, grid, 2000.0, floor=0.0).d_l
+    assert bare.nnz > full.d_l.nnz and np.all(bare.data > 0)
+    assert abs(bare.sum() / full.d_l.sum() - 1) < 1e-5
+    with pytest.raises(ValueError, match='radius'):
+        cm.sample_response(part, 12, job, grid, 2000.0, radius=0.0)
+    with pytest.raises(ValueError, match='floor'):
+        cm.sample_response(part, 12, job, grid, 2000.0, floor=1.0)

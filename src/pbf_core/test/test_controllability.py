@@ -125,6 +125,25 @@ def test_adjacent_ratio_eq_d_remark():
     assert res.max_ratio == np.inf and res.worst == (2, 1)
 
 
+def test_adjacent_ratio_skips_pairs_beyond_the_reach():
+    # a model of finite reach stores the pairs it reaches (positive) and nothing else: a pair
+    # with a zero entry is then no comparison, and the ratio stays finite; by the definition
+    # the zero d[4, 2] beside d[4, 1] > 0 is an infinite ratio
+    d = np.tril(0.3 ** np.subtract.outer(np.arange(5), np.arange(5)).clip(0))
+    d[4, 2] = 0.0                     # beyond the reach: farther away than the older d[4, 1]
+    d[3, 1] = 0.9 * d[3, 2]           # the worst compared pair
+    full = adjacent_ratio(d)
+    assert full.max_ratio == np.inf and full.worst == (4, 2)
+    assert full.pairs == 10 and full.skipped == 0          # the lower triangle's 1+2+3+4
+    res = adjacent_ratio(sp.csr_matrix(d), beyond_reach='skip')
+    assert res.max_ratio == pytest.approx(0.9) and res.worst == (3, 2) and not res.holds
+    assert res.pairs == 8 and res.skipped == 2             # the two pairs of d[4, 2]
+    assert res.share_below == pytest.approx(7 / 8)
+    assert adjacent_ratio(np.eye(3), beyond_reach='skip').pairs == 0
+    with pytest.raises(ValueError, match='beyond_reach'):
+        adjacent_ratio(d, beyond_reach='zero')
+
+
 @pytest.mark.parametrize('func', [diagonal_dominance, theorem1, adjacent_ratio])
 def test_bad_matrices(func):
     with pytest.raises(ValueError, match='square'):

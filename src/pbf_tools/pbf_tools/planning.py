@@ -67,6 +67,14 @@ def make_plan_inputs(args: argparse.Namespace):
     return part, scan, part_grid(part, scan.voxel_size, scan.grid_margin)
 
 
+def job_options(args: argparse.Namespace) -> Dict[str, Any]:
+    """Return the :func:`pbf_core.jobfile.build_job` options of the scan and delay options."""
+    from pbf_core.jobfile import DELAY_FIELDS
+    return {'lookup': args.lookup, 'nominal_power': args.nominal_power,
+            'min_power': args.min_power, 'max_power': args.max_power,
+            'delays': {name: getattr(args, name) for name in DELAY_FIELDS}}
+
+
 def parse_layers(text: str, num_layers: int) -> Tuple[int, int]:
     """Parse ``A:B`` (B exclusive; either side may be empty) against the part's layers."""
     try:
@@ -92,15 +100,13 @@ def cmd_plan(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     table = np.full(grid.num_voxels, args.nominal_power)
-    delays = {name: getattr(args, name) for name in jobfile.DELAY_FIELDS}
+    options = job_options(args)
+    delays = options['delays']
     layers = []
     for layer in range(lo, hi):
         plan = plan_layer(part, layer, scan, grid)
         try:            # build_job checks the delays (finite, >= 0)
-            job = jobfile.build_job(plan, table, lookup=args.lookup,
-                                    nominal_power=args.nominal_power,
-                                    min_power=args.min_power, max_power=args.max_power,
-                                    delays=delays)
+            job = jobfile.build_job(plan, table, **options)
         except ValueError as exc:
             raise CliError(str(exc)) from None
         sha = jobfile.save_job(job, out / f'scan_{layer}.xml')
@@ -171,28 +177,110 @@ def cmd_job_inspect(args: argparse.Namespace) -> int:
 
 
 def cmd_analyze(args: argparse.Namespace) -> int:
-    """Print the controllability numbers of one layer."""
+    """Print the controllability numbers of one layer (and, with --run, the model's fit)."""
     from pbf_core.analysis import analyze_layer
-    part, scan, grid = make_plan_inputs(args)
+    fit = None
+    if args.run:
+        if args.model != 'control':
+            raise CliError('--run fits the control model: --model fd does not apply')
+        planned, lookup, fit = _run_fit(Path(args.run), args.layer)
+        part, scan, grid = planned.part, planned.scan, planned.grid
+        options, model_config = planned.job_options, planned.config
+    else:
+        part, scan, grid = make_plan_inputs(args)
+        lookup = args.lookup
+        options = job_options(args)
+        model_config = None
     if not 0 <= args.layer < part.num_layers:
         raise CliError(f'--layer must be in 0..{part.num_layers - 1}, got {args.layer}')
+    for name in ('radius', 'horizon', 'mesh_size'):
+        value = getattr(args, name)
+        if value is not None and not (math.isfinite(value) and value > 0):
+            raise CliError(f'--{name.replace("_", "-")} must be a number > 0, got {value!r}')
+    if not (math.isfinite(args.floor) and 0 <= args.floor < 1):
+        raise CliError(f'--floor must be in [0, 1), got {args.floor!r}')
+    if args.window_layers < 1:
+        raise CliError(f'--window-layers must be >= 1, got {args.window_layers}')
+    print(f'pbf analyze: {part.name} layer {args.layer}, {args.model} model, '
+          f'{scan.sample_rate:g} Hz', file=sys.stderr, flush=True)
     try:
-        result = analyze_layer(part, args.layer, scan, grid, lookup=args.lookup,
+        result = analyze_layer(part, args.layer, scan, grid, lookup=lookup, model=args.model,
+                               job_options=options, model_config=model_config,
+                               radius=args.radius, horizon=args.horizon, floor=args.floor,
                                mesh_size=args.mesh_size, window_layers=args.window_layers)
     except ValueError as exc:
         raise CliError(str(exc)) from None
+    if fit is not None:
+        result['run'] = str(Path(args.run).resolve())
+        result['fit'] = fit
     if args.json:
         print(json.dumps(_jsonable(result), indent=1))
         return 0
     for key, value in result.items():
-        print(f'{key:28s} {value}')
+        if isinstance(value, dict):
+            for sub, v in value.items():
+                print(f'{key + "." + sub:28s} {v}')
+        else:
+            print(f'{key:28s} {value}')
     return 0
+
+
+def _run_fit(run_dir: Path, layer: int):
+    """``(planned models, lookup, fit)`` of a run's layer with its SILC node's model."""
+    from pbf_core import run_files, voxelize
+    from pbf_core.analysis import model_fit
+    from pbf_core.run_config import read_run_config, RunConfigError
+    from pbf_core.silc import grids_match
+    from pbf_silc import node as silc
+
+    from . import demo
+    from .params import resolve
+    if not run_dir.is_dir():
+        raise CliError(f'--run: no such run directory: {run_dir}')
+    try:
+        config = read_run_config(run_dir)
+        values = resolve(silc.PARAMS, demo.node_parameters(config, 'silc', run_dir))
+        planned = silc.planned_models(values)
+    except (RunConfigError, ValueError) as exc:
+        raise CliError(f'--run {run_dir}: {exc}') from None
+    if not 0 <= layer < planned.part.num_layers:
+        raise CliError(f'--layer must be in 0..{planned.part.num_layers - 1}, got {layer}')
+    map_path = run_dir / 'layers' / f'layer_{layer}.npz'
+    if not map_path.is_file():
+        raise CliError(f'--run {run_dir}: no map of layer {layer} ({map_path.name})')
+    try:
+        measured = voxelize.load_layer_npz(map_path)
+    except (OSError, ValueError, KeyError) as exc:
+        raise CliError(f'{map_path}: not a voxel map file ({exc})') from None
+    if measured.grid is None or not grids_match(measured.grid, planned.grid):
+        raise CliError(f'{map_path}: its grid is not the grid the run plans')
+    power_path = run_files.power_npz_path(run_dir / 'layers', layer)
+    power = np.full(planned.grid.num_voxels, values['nominal_power'])
+    source = 'nominal'
+    if power_path.is_file():
+        power = run_files.load_power_npz(power_path).filled()
+        source = power_path.name
+    model = planned(layer)
+    try:
+        fit = model_fit(model, measured.y_s, power, measured.counts > 0)
+    except ValueError as exc:
+        raise CliError(f'{map_path}: {exc}') from None
+    fit = {'law': values['law'], 'power': source, **fit}
+    after = run_files.power_npz_path(run_dir / 'layers', layer + 1)
+    if after.is_file():                 # what the run's own law had learned from this map
+        table = run_files.load_power_npz(after)
+        if table.law == 'model':
+            fit['law_k_own_px_per_W'] = table.k_own
+            fit['law_k_carried_px_per_K'] = table.k_carried
+    return planned, values['lookup'], fit
 
 
 def _jsonable(d: Dict[str, Any]) -> Dict[str, Any]:
     out = {}
     for k, v in d.items():
-        if isinstance(v, (np.floating, float)):
+        if isinstance(v, dict):
+            v = _jsonable(v)
+        elif isinstance(v, (np.floating, float)):
             v = None if not math.isfinite(float(v)) else float(v)
         elif isinstance(v, (np.integer,)):
             v = int(v)
@@ -244,10 +332,23 @@ def add_job_parser(sub) -> None:
 
 def add_analyze_parser(sub) -> None:
     """Register ``pbf analyze``."""
-    p = sub.add_parser('analyze', help="controllability numbers of a layer (paper's theorems)")
+    p = sub.add_parser('analyze', help="controllability numbers of a layer (paper's theorems) "
+                       "on the control model, and its fit to a run's map")
     add_scan_options(p)
+    add_delay_options(p)
     p.add_argument('--layer', type=int, default=0, help='layer (0)')
-    p.add_argument('--mesh-size', type=float, default=0.1, help='thermal mesh [mm] (0.1)')
-    p.add_argument('--window-layers', type=int, default=3, help='L, layers in the model (3)')
+    p.add_argument('--model', choices=('control', 'fd'), default='control',
+                   help="D_L of the control model (default) or of the paper's FD model")
+    p.add_argument('--radius', type=float, default=None,
+                   help="control model: reach of D_L [mm] (the model's, 2)")
+    p.add_argument('--horizon', type=float, default=None,
+                   help="control model: horizon of D_L [s] (the model's, 0.15)")
+    p.add_argument('--floor', type=float, default=1e-6,
+                   help="control model: pairs below this fraction of the frame's own "
+                   'deposit are beyond the reach (1e-6)')
+    p.add_argument('--mesh-size', type=float, default=0.1, help='fd: thermal mesh [mm] (0.1)')
+    p.add_argument('--window-layers', type=int, default=3, help='fd: L, layers in the model (3)')
+    p.add_argument('--run', help="a demo's or tune's run directory: its part, plan and SILC "
+                   'model, and the fit to its map of --layer (the scan options are not used)')
     p.add_argument('--json', action='store_true', help='print JSON')
     p.set_defaults(func=cli_command(cmd_analyze))
