@@ -136,6 +136,19 @@ def test_analyze_prism_layer_on_the_control_model():
     assert carried['relative_sd'] > 0.3
 
 
+def test_analyze_prism_layer_at_20_khz(capsys):
+    # ten times the samples (12,552): D_L stays sparse (13 M of its 158 M entries) and the
+    # layer builds and checks well within the 2 minutes asked, in CPU time (~5-7 s)
+    rc, out, err = pbf_here(capsys, 'analyze', '--part', 'prism', '--layer', '12',
+                            '--sample-rate', '20000', '--json')
+    assert rc == 0, err
+    info = json.loads(out)
+    assert info['num_samples'] == 12552 and info['rank_G_s'] == info['num_voxels'] == 220
+    assert 0 < info['cpu_seconds'] < 120.0
+    assert 0 < info['D_L_nnz'] < 0.1 * 12552 ** 2
+    assert math.isfinite(info['worst_adjacent_ratio'])
+
+
 def test_analyze_keeps_the_papers_fd_model(capsys):
     # a small layer (the half ellipsoid's 97th, 93 samples): the same samples, voxels and
     # rank with both models; the FD model's truncated D_L has zeros beside non-zero entries,

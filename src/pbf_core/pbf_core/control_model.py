@@ -49,8 +49,8 @@ from .scanpath import sample_sets_from_voxels
 from .thermal import Material, STEEL
 
 __all__ = ['REACH_FLOOR', 'LayerControlModel', 'ModelConfig', 'PlannedModels',
-           'SampleResponse', 'impulse_response', 'layer_model', 'model_cache_clear',
-           'sample_response']
+           'SampleResponse', 'compile_kernels', 'impulse_response', 'layer_model',
+           'model_cache_clear', 'sample_response']
 
 
 @dataclass(frozen=True)
@@ -537,6 +537,29 @@ def sample_response(part: Part, layer: int, job: jobfile.ScanJob, grid: VoxelGri
     return SampleResponse(int(layer), inp.positions, grid.voxel_of(inp.positions),
                           d_l, config.radius, config.horizon, float(floor),
                           time.perf_counter() - t0)
+
+
+def compile_kernels() -> float:
+    """Compile the model's kernels (numba, cached on disk) on a prism layer; seconds.
+
+    The pair and sample kernels, the impulse response's engine and the adjacent-ratio test
+    of :mod:`pbf_core.controllability`. ``make setup`` runs it once after the build, with the
+    plant's :func:`pbf_core.plant.compile_engine`, so that no node, ``pbf analyze`` or test
+    pays the compile time (~10 s CPU on first use).
+    """
+    from . import controllability
+    from .geometry import prism
+    from .scanpath import part_grid, ScanParams
+    t0 = time.perf_counter()
+    part = prism()
+    scan = ScanParams()
+    grid = part_grid(part, scan.voxel_size, scan.grid_margin)
+    planned = PlannedModels(part, scan, grid)
+    job = planned.job(0)
+    layer_model(part, 0, job, grid, scan.sample_rate)
+    resp = sample_response(part, 0, job, grid, scan.sample_rate)
+    controllability.adjacent_ratio(resp.d_l, beyond_reach='skip')
+    return time.perf_counter() - t0
 
 
 class PlannedModels:
