@@ -13,6 +13,9 @@ SRC_FILES := $(shell find src -type f -not -path '*/__pycache__/*' -not -name '*
                -not -path '*/.pytest_cache/*' -not -path '*/.hypothesis/*')
 IN_WS := source $(WS)/env.sh &&
 PYTEST_ARGS ?=
+# make test runs the suite on this many pytest-xdist workers (one per core of a 2-core host);
+# a module's tests stay on one worker, so its module fixtures (a demo run) run once.
+TEST_WORKERS ?= 2
 
 .PHONY: setup demo test test-fast bench lint clean
 
@@ -30,9 +33,12 @@ demo: setup
 
 test:
 	@start=$$(date +%s); status=0; \
-	$(MAKE) --no-print-directory setup && \
-	$(IN_WS) python -m pytest src/*/test tests $(PYTEST_ARGS) || status=$$?; \
-	echo "make test: $$(( $$(date +%s) - start )) s in all (set-up and tests)"; exit $$status
+	$(MAKE) --no-print-directory setup || exit $$?; \
+	tests=$$(date +%s); \
+	$(IN_WS) python -m pytest -n $(TEST_WORKERS) --dist loadscope tests src/*/test \
+	  $(PYTEST_ARGS) || status=$$?; \
+	end=$$(date +%s); echo "make test: tests $$(( end - tests )) s, set-up and tests \
+	$$(( end - start )) s"; exit $$status
 
 test-fast: setup
 	$(IN_WS) python -m pytest src/*/test tests -m 'not ros and not slow and not linter' \

@@ -475,15 +475,15 @@ def run_demo(config: RunConfig, run_dir: Path, out=sys.stdout,
             group.start('recorder',
                         ['ros2', 'bag', 'record', '-o', str(bag_dir)] + list(TOPICS))
             for name, cmd in commands:
-                if name == 'scanner_bridge':
-                    # Everything listens before the first job goes out. The recorder subscribes
-                    # to a topic once its publisher exists, so /pbf/job is recorded from the
-                    # bridge's latched job and /pbf/melt_pool before the plant's first frame
-                    # (the plant waits for two frame subscribers: recorder and voxelizer).
-                    wait_graph(monitor, group, {'/pbf/voxel_map': 3, '/pbf/layer_done': 3,
-                                                '/pbf/power_table': 1, '/pbf/job': 2,
-                                                '/pbf/melt_pool': 2}, 60.0, interrupted)
                 group.start(name, cmd)
+            # All nodes start at once (their start-ups overlap: ~3 s of the bridge's planning
+            # among them). The bridge holds its first job until the plant, voxelizer and
+            # recorder subscribe to /pbf/job, and the plant its first frame until recorder and
+            # voxelizer subscribe to /pbf/melt_pool; the other topics are latched. This only
+            # checks, bounded, that every node joined the graph.
+            wait_graph(monitor, group, {'/pbf/voxel_map': 3, '/pbf/layer_done': 3,
+                                        '/pbf/power_table': 1, '/pbf/job': 2,
+                                        '/pbf/melt_pool': 2}, 60.0, interrupted)
             status = follow(monitor, group, num_layers, config.layer_timeout, t0,
                             interrupted, out, config)
         except DemoError as exc:

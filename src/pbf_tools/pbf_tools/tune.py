@@ -17,10 +17,11 @@ the plant's time (the default prism: ~12 s a run against 25-39 s for ``pbf demo`
 import argparse
 import json
 import math
+import os
 from pathlib import Path
 import sys
 import time
-from typing import Any, Dict, List, Optional, TYPE_CHECKING
+from typing import Any, Dict, List, Optional, Tuple, TYPE_CHECKING
 
 from pbf_core.run_config import RunConfig
 
@@ -128,7 +129,7 @@ def run_offline(config: RunConfig, run_dir: Path, label: str = '',
     dict
         :func:`pbf_core.run_summary.summarize_run` of the run.
     """
-    from pbf_core import loop, run_summary
+    from pbf_core import loop
     if (run_dir / 'layers').exists() and any((run_dir / 'layers').iterdir()):
         raise CliError(f'{run_dir / "layers"} holds files already: choose a new --out')
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -151,9 +152,34 @@ def run_offline(config: RunConfig, run_dir: Path, label: str = '',
         loop.run_loop(setup, run_dir, progress)
     except ValueError as exc:
         raise CliError(f'{label}: {exc}') from None
+    return summarize(run_dir, reference)
+
+
+def summarize(run_dir: Path, reference: Optional[float] = None) -> Dict[str, Any]:
+    """Write and return the summary of a finished run (errors against ``reference``)."""
+    from pbf_core import run_summary
     summary = run_summary.summarize_run(run_dir, reference=reference)
     run_summary.write_summary(run_dir, summary)
     return summary
+
+
+def run_all(runs: List[Tuple[str, Path, RunConfig]], jobs: int) -> Dict[str, Dict[str, Any]]:
+    """Run each ``(name, run_dir, config)`` with :func:`run_offline`; summaries by name.
+
+    With ``jobs`` > 1 the runs go to that many worker processes (forked where the platform
+    has it): the runs are independent and each is deterministic, so the results are those of
+    one process, in the wall time of the longest run on a machine with the cores for them.
+    """
+    if jobs <= 1 or len(runs) <= 1:
+        return {name: run_offline(config, path, name) for name, path, config in runs}
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+    methods = multiprocessing.get_all_start_methods()
+    context = multiprocessing.get_context('fork' if 'fork' in methods else 'spawn')
+    with ProcessPoolExecutor(max_workers=min(jobs, len(runs)), mp_context=context) as pool:
+        futures = {name: pool.submit(run_offline, config, path, name)
+                   for name, path, config in runs}
+        return {name: future.result() for name, future in futures.items()}
 
 
 def _pct(value: Optional[float], ref: Optional[float]) -> Optional[float]:
@@ -227,10 +253,13 @@ def main(args: argparse.Namespace) -> int:
     open_run = ('open loop', out_dir / 'open_loop',
                 base.with_sections({'run': {'open_loop': True}}))
     t0 = time.monotonic()
-    summaries = {name: run_offline(config, path, name) for name, path, config in closed}
+    jobs = args.jobs if args.jobs is not None else min(os.cpu_count() or 1, len(closed) + 1)
+    if jobs < 1:
+        raise CliError(f'--jobs {jobs}: give at least 1')
+    summaries = run_all(closed + [open_run], jobs)
     # the open loop's errors are against the closed loop's y_d (as for pbf report --compare)
     ref = summaries[closed[0][0]]['reference']
-    summaries[open_run[0]] = run_offline(open_run[2], open_run[1], open_run[0], reference=ref)
+    summaries[open_run[0]] = summarize(open_run[1], reference=ref)
     runs = [open_run] + closed
     open_edge = _edge_errors(summaries['open loop'], ref, first)
     rows = [_row(name, summaries[name], ref, at, first, open_edge) for name, _, _ in runs]
@@ -309,4 +338,6 @@ def add_parser(sub) -> None:
     p.add_argument('--out', help='folder of the run directories (runs/tune-<part>-<time>)')
     p.add_argument('--plot', action='store_true', help='draw OUT/tune.png')
     p.add_argument('--json', action='store_true', help='print JSON')
+    p.add_argument('--jobs', type=int, help='runs at once, in worker processes (default: one '
+                   'per core, at most one per run; 1: all in this process)')
     p.set_defaults(func=cli_command(main), open_loop=False)

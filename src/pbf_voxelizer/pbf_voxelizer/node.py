@@ -105,6 +105,7 @@ class Voxelizer(Node):
         self.pending: Dict[int, List[MeltPoolFrame]] = {}
         self.num_pending = 0
         self.late = 0
+        self.late_by_layer: Dict[int, int] = {}     # late frames not yet logged, by layer
         self.grace_timers = {}
         if v['preview_max'] <= v['preview_min']:
             raise ValueError(f"preview_max ({v['preview_max']}) must be above preview_min "
@@ -244,6 +245,7 @@ class Voxelizer(Node):
         for frame in self.pending.pop(layer, []):
             self.num_pending -= 1
             self.add(acc, frame)
+        self.log_late()
         self.get_logger().info(f'layer {layer}: expecting {acc.num_samples} frames')
         self.try_finish(layer)
 
@@ -268,8 +270,7 @@ class Voxelizer(Node):
                 self.finish(layer)
         elif layer in self.published:
             self.late += 1
-            self.get_logger().warning(f'late frames of layer {layer} dropped ({self.late} so '
-                                      'far)', throttle_duration_sec=5.0)
+            self.late_by_layer[layer] = self.late_by_layer.get(layer, 0) + 1
         elif self.num_pending < self.values['max_pending']:
             self.pending.setdefault(layer, []).append(msg)
             self.num_pending += 1
@@ -372,8 +373,17 @@ class Voxelizer(Node):
                     msg.header.stamp)):
                 pub.publish(img)
 
+    def log_late(self) -> None:
+        """Log one line per layer for the frames that came after its map (then dropped)."""
+        for layer, count in sorted(self.late_by_layer.items()):
+            self.get_logger().warning(
+                f'layer {layer}: {count} frame(s) came after its map was published and were '
+                'dropped (the map has the frames received within the grace period)')
+        self.late_by_layer.clear()
+
     def stop_work(self) -> Optional[str]:
         """Return the layers a stop leaves without a map (the node has no long work)."""
+        self.log_late()
         texts = [f'layer {layer} unfinished: {acc.samples_received} of {acc.num_samples} '
                  'frames received, no voxel map published'
                  for layer, acc in sorted(self.layers.items())]

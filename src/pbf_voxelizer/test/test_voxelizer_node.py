@@ -288,6 +288,9 @@ def test_map_published_once_per_layer(make, tmp_path):
     np.testing.assert_array_equal(values(second), y_s.astype(np.float32))
     assert h.vox.late == len(range(0, lay.n, 50))
     assert sorted(p.name for p in h.out.iterdir()) == ['layer_4.npz', 'layer_5.npz']
+    # the late frames of layer 4 are one line, logged as the next layer starts
+    assert len(h.log.find('warning', 'came after its map')) == 1
+    assert h.log.find('warning', f'layer 4: {len(range(0, lay.n, 50))} frame(s) came after')
 
 
 def test_grace_period_publishes_without_all_frames(make, tmp_path):
