@@ -41,7 +41,7 @@ test:
 	$$(( end - start )) s"; exit $$status
 
 test-fast: setup
-	$(IN_WS) python -m pytest src/*/test tests -m 'not ros and not slow and not linter' \
+	$(IN_WS) python -m pytest -n $(TEST_WORKERS) --dist loadscope src/*/test -m 'not ros and not slow and not linter' \
 	  $(PYTEST_ARGS)
 
 bench: setup

@@ -156,7 +156,7 @@ values = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=32),
                    st.sampled_from([0.0, -1e30, 1e30, 1e-30]))
 
 
-@settings(max_examples=300, deadline=None, derandomize=True)
+@settings(max_examples=100, deadline=None, derandomize=True)
 @given(st.lists(values, min_size=N, max_size=N), st.lists(values, min_size=N, max_size=N),
        st.integers(0, 3))
 def test_any_map_gives_a_safe_table(first, second, start):

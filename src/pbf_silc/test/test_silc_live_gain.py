@@ -21,6 +21,8 @@ import rclpy
 from rclpy.context import Context
 from rclpy.parameter import Parameter
 
+pytestmark = pytest.mark.ros  # starts ROS 2 processes or nodes
+
 GRID = VoxelGrid(origin_x=0.0, origin_y=0.0, voxel_size=0.5, nx=12, ny=10)
 
 

@@ -23,6 +23,8 @@ from rclpy.duration import Duration
 from rclpy.experimental import EventsExecutor
 from rclpy.serialization import serialize_message
 
+pytestmark = pytest.mark.ros  # starts ROS 2 processes or nodes
+
 N_FRAMES = 2000
 RATE_HZ = 2000.0
 FRAME_TOPIC = '/pbf/melt_pool'

@@ -7,6 +7,9 @@ import subprocess
 import sys
 
 from pbf_tools import demo
+import pytest
+
+pytestmark = pytest.mark.ros  # starts ROS 2 processes
 
 # A process that makes a participant and a writer: Fast DDS reads the profiles file then.
 PROBE = ('import rclpy\n'

@@ -164,6 +164,7 @@ def test_main_ok_and_errors(runs, tmp_path, capsys):
 
 def test_a_gain_changed_during_the_build_is_shown(runs, tmp_path):
     closed, _ = runs
+    report.render_report(closed)      # the test stands alone (its own summary and report)
     summary = json.loads((closed / 'summary.json').read_text())
     assert {row['gamma'] for row in summary['layers'] if row['has_power_table']} == {0.2}
     assert report.gamma_changes(summary) == []

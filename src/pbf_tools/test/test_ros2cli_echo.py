@@ -12,6 +12,8 @@ import rclpy
 from rclpy.context import Context
 import yaml
 
+pytestmark = pytest.mark.ros  # starts ROS 2 processes or nodes
+
 
 @pytest.fixture(scope='module')
 def graph():

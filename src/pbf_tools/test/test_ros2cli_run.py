@@ -9,6 +9,8 @@ from pbf_tools.ros2cli.testing import domain_id_for, plain, popen_ros2, run_ros2
 import pytest
 import yaml
 
+pytestmark = pytest.mark.ros  # starts ROS 2 processes or nodes
+
 
 @pytest.fixture
 def domain(request) -> int:
