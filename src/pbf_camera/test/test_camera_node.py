@@ -122,7 +122,11 @@ def test_folder_replay_gives_the_sim_plants_power_table(ros_factory, make_layer,
         ros.wait_matched(source, frame_subscribers=2)
         ros.job_pub.publish(layer.msg)
         assert ros.spin_until(lambda: len(ros.tables) > 0, 30.0), f'{name}: no power table'
-        assert len(ros.frames_of(0)) == result.num_samples
+        # every sample once; a voxelizer that finds frames missing resend_after s after the
+        # LayerDone (a loaded machine) asks the source again, whose repeats are seen here too
+        assert sorted({f.sample for f in ros.frames_of(0)}) == list(range(result.num_samples))
+        assert ros.spin_until(lambda: len(ros.maps) > 0, 30.0), f'{name}: no voxel map'
+        assert ros.maps[0].samples_received == result.num_samples
         return ros
 
     camera = run('camera', lambda r: r.node(
