@@ -490,7 +490,7 @@ def run_demo(config: RunConfig, run_dir: Path, out=sys.stdout,
             print(f'pbf demo: {exc}', file=sys.stderr)
             status = 1
         finally:
-            codes = group.stop_all()
+            codes = group.stop_all(last=('recorder',))
             if monitor is not None:
                 monitor.close()
             domain.release()

@@ -16,6 +16,7 @@ import signal
 import stat
 import subprocess
 import tempfile
+import threading
 from typing import Dict, IO, Iterator, List, Optional, Sequence
 
 from .orphans import guard_command, SUPERVISOR_ENV
@@ -193,12 +194,31 @@ class ProcessGroup:
         proc.log.close()
         return proc.popen.poll()
 
-    def stop_all(self, timeout: float = 10.0) -> Dict[str, Optional[int]]:
-        """Stop every process in reverse start order; return their exit codes."""
-        codes = {}
-        for proc in reversed(self.procs):
+    def stop_all(self, timeout: float = 10.0,
+                 last: Optional[Sequence[str]] = None) -> Dict[str, Optional[int]]:
+        """Stop every process; return their exit codes.
+
+        Without ``last``, one after the other in reverse start order. With it, the processes
+        not named there at once (a thread each, so that one slow stop does not hold up the
+        others), then those named, in reverse start order: a recorder named in ``last`` sees
+        the others' last messages.
+        """
+        if last is None:
+            return {proc.name: self.stop_one(proc, timeout) for proc in reversed(self.procs)}
+        codes: Dict[str, Optional[int]] = {}
+
+        def stop(proc: Managed) -> None:
             codes[proc.name] = self.stop_one(proc, timeout)
-        return codes
+        threads = [threading.Thread(target=stop, args=(proc,), name=f'stop {proc.name}')
+                   for proc in self.procs if proc.name not in last]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join()
+        for proc in reversed(self.procs):
+            if proc.name in last:
+                stop(proc)
+        return {proc.name: codes[proc.name] for proc in reversed(self.procs)}
 
     def wait_exit(self, proc: Managed, timeout: float) -> Optional[int]:
         """Wait up to ``timeout`` s for ``proc`` to exit by itself; return its code or None."""

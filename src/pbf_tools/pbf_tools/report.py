@@ -36,9 +36,10 @@ are judged by the same y_d over the same layers.
 import argparse
 import html
 import math
+import os
 from pathlib import Path
 import sys
-from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple, Union
 
 from matplotlib import colormaps
 from matplotlib.figure import Figure
@@ -501,7 +502,7 @@ def _write_html(path: Path, runs: List[_Run], figures: List[Tuple[str, str]]) ->
 
 
 def render_report(run_dir: PathLike, compare_dir: Optional[PathLike] = None,
-                  layers: Optional[Sequence[int]] = None) -> Path:
+                  layers: Optional[Sequence[int]] = None, jobs: Optional[int] = None) -> Path:
     """Write ``RUN/summary.json`` and ``RUN/report/index.html`` with its PNGs.
 
     Parameters
@@ -513,6 +514,8 @@ def render_report(run_dir: PathLike, compare_dir: Optional[PathLike] = None,
         its errors are measured against this run's reference.
     layers : sequence of int, optional
         Layers of the map figures; default :func:`default_layers`.
+    jobs : int, optional
+        Processes drawing the figures (:func:`draw_all`); default one per core.
 
     Returns
     -------
@@ -543,40 +546,76 @@ def render_report(run_dir: PathLike, compare_dir: Optional[PathLike] = None,
     out = Path(run_dir) / REPORT_DIRNAME
     out.mkdir(parents=True, exist_ok=True)
     figures: List[Tuple[str, str]] = []
+    draws: List[Tuple[Callable[..., Any], tuple]] = []    # (figure function, arguments)
     for layer in layers:
         name = f'maps_layer_{layer}.png'
-        _map_figure(runs, layer, out / name)
+        draws.append((_map_figure, (runs, layer, out / name)))
         figures.append((name, f'Layer {layer}: power table [W] and error y_s - y_d'
                               + (' (left: compared run, right: this run)'
                                  if len(runs) > 1 else '')))
     ref = main.summary['reference']
     unit = main.data.maps[main.data.layers[0]].unit or 'px'
-    _regional_figure(runs, 'y', f'mean melt-pool area [{unit}]',
-                     'Average melt-pool size in different regions', ref,
-                     f'reference y_d = {_fmt(ref)}', True, out / 'regional_avg.png')
+    draws.append((_regional_figure, (runs, 'y', f'mean melt-pool area [{unit}]',
+                                     'Average melt-pool size in different regions', ref,
+                                     f'reference y_d = {_fmt(ref)}', True,
+                                     out / 'regional_avg.png')))
     figures.append(('regional_avg.png', 'Average melt-pool size per region against layer'))
-    _regional_figure(runs, 'u', 'mean power [W]', 'Average laser power in different regions',
-                     main.data.nominal_power, f'nominal {_fmt(main.data.nominal_power)} W',
-                     False, out / 'regional_pwr.png')
+    draws.append((_regional_figure, (runs, 'u', 'mean power [W]',
+                                     'Average laser power in different regions',
+                                     main.data.nominal_power,
+                                     f'nominal {_fmt(main.data.nominal_power)} W', False,
+                                     out / 'regional_pwr.png')))
     figures.append(('regional_pwr.png', 'Average laser power per region against layer'))
-    _average_figure(runs, 'y_mean', 'Average of all outputs in each layer', unit,
-                    out / 'avg_all.png')
+    draws.append((_average_figure, (runs, 'y_mean', 'Average of all outputs in each layer',
+                                    unit, out / 'avg_all.png')))
     figures.append(('avg_all.png', 'Layer average of all outputs'))
-    _average_figure(runs, 'y_edge', 'Average of edge outputs in each layer', unit,
-                    out / 'avg_edge.png')
+    draws.append((_average_figure, (runs, 'y_edge', 'Average of edge outputs in each layer',
+                                    unit, out / 'avg_edge.png')))
     figures.append(('avg_edge.png', 'Layer average of the edge outputs'))
     history = law_history(main.data.run_dir) if _law(main) == 'model' else []
     if history:
-        _law_figure(main, history, out / 'law_scales.png')
+        draws.append((_law_figure, (main, history, out / 'law_scales.png')))
         figures.append(('law_scales.png', 'The scales of the model-based law against layer: '
                         "k_own, the melt-pool size per watt of the voxel's own power, and "
                         'k_carried, per unit of the heat carried from earlier inputs'))
-    _gain_figure(main, unit, out / 'gain_seen.png')
+    draws.append((_gain_figure, (main, unit, out / 'gain_seen.png')))
     figures.append(('gain_seen.png', 'Region mean size against region mean power, one point '
                     'per layer from the last nominal one: the slope is the gain the controller '
                     'met, and SILC takes about 1 - gamma x gain of a region error per layer '
                     "(pbf plant-curve prints the plant's own curve)"))
+    draw_all(draws, jobs)
     return _write_html(out / 'index.html', runs, figures)
+
+
+_DRAWS: List[Tuple[Callable[..., Any], tuple]] = []
+
+
+def _draw(index: int) -> None:
+    fn, args = _DRAWS[index]
+    fn(*args)
+
+
+def draw_all(draws: List[Tuple[Callable[..., Any], tuple]], jobs: Optional[int] = None) -> None:
+    """Call each ``(figure function, arguments)``; in ``jobs`` forked processes if > 1.
+
+    The figures are independent files, so forked workers (which inherit the loaded runs)
+    draw them side by side; where the platform cannot fork, or with one job, in this process.
+    """
+    import multiprocessing
+    jobs = (os.cpu_count() or 1) if jobs is None else jobs
+    if jobs <= 1 or len(draws) <= 1 or 'fork' not in multiprocessing.get_all_start_methods():
+        for fn, args in draws:
+            fn(*args)
+        return
+    from concurrent.futures import ProcessPoolExecutor
+    global _DRAWS
+    _DRAWS = draws
+    try:
+        with ProcessPoolExecutor(min(jobs, len(draws)),
+                                 mp_context=multiprocessing.get_context('fork')) as pool:
+            list(pool.map(_draw, range(len(draws))))
+    finally:
+        _DRAWS = []
 
 
 class _UsageError(Exception):
