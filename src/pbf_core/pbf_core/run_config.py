@@ -1,8 +1,10 @@
 """A run's configuration: the parameter sections of ``params.yaml``, parsed and checked once.
 
-A run (``pbf demo``, ``pbf tune``, ``pbf replay``) is configured by six sections: ``run``
+A run (``pbf demo``, ``pbf tune``, ``pbf replay``) is configured by eight sections: ``run``
 (the part, the layer count, the first controlled layer, open loop or not, the layer timeout:
-the fields of :class:`RunConfig`), ``common`` (values every node that declares them
+the fields of :class:`RunConfig`), ``hosts`` (one host, or the demo's processes split over
+two network namespaces, and which runs where: :attr:`RunConfig.placement`), ``restart``
+(the demo supervisor's restart policy), ``common`` (values every node that declares them
 receives) and one section per node, ``scanner_bridge``, ``sim_plant``, ``voxelizer`` and
 ``silc``. :data:`DEFAULTS`, then the part's own defaults (:data:`PART_DEFAULTS`), complete
 what a file leaves out. A node's values are ``common`` updated by its own section
@@ -26,16 +28,29 @@ from typing import Any, Dict, Mapping, Optional, Sequence, Tuple, Union
 
 import yaml
 
-__all__ = ['SECTIONS', 'NODE_SECTIONS', 'DEFAULTS', 'PART_DEFAULTS', 'PARAMS_FILE', 'PART_DIR',
+__all__ = ['SECTIONS', 'NODE_SECTIONS', 'PROCESSES', 'HOST_LAYOUTS', 'RESTART_POLICIES',
+           'DEFAULTS', 'PART_DEFAULTS', 'PARAMS_FILE', 'PART_DIR',
            'RunConfigError', 'RunConfig', 'read_run_config', 'resolve_part', 'pinned_part']
 
 PathLike = Union[str, Path]
 
-SECTIONS = ('run', 'common', 'scanner_bridge', 'sim_plant', 'voxelizer', 'silc')
+SECTIONS = ('run', 'hosts', 'restart', 'common', 'scanner_bridge', 'sim_plant', 'voxelizer',
+            'silc')
 """The sections of a parameter file, in the order ``params.yaml`` lists them."""
 
-NODE_SECTIONS = SECTIONS[2:]
+NODE_SECTIONS = SECTIONS[4:]
 """The sections of one node each."""
+
+PROCESSES = ('scanner_bridge', 'sim_plant', 'voxelizer', 'silc', 'recorder', 'monitor')
+"""The processes of a demo that ``hosts.placement`` puts on a host (``monitor``: the demo's
+own node, which follows the build, and ``pbf demo`` itself)."""
+
+HOST_LAYOUTS = ('one', 'split')
+"""``hosts.layout``: every process on this host, or two hosts (network namespaces)."""
+
+RESTART_POLICIES = ('never', 'on-crash')
+"""``restart.policy``: a node that dies ends the demo, or one killed by a signal (SIGKILL,
+SIGSEGV, the OOM killer) is started again, at most ``max_restarts`` times."""
 
 PARAMS_FILE = 'params.yaml'
 """The run directory's configuration file."""
@@ -51,6 +66,14 @@ DEFAULTS: Dict[str, Dict[str, Any]] = {
         'open_loop': False,
         'layer_timeout': 120.0,
     },
+    'hosts': {
+        'layout': 'one',
+        'link_loss': 0.0,
+        'placement': {'scanner_bridge': 'machine', 'sim_plant': 'machine',
+                      'voxelizer': 'machine', 'silc': 'controller', 'recorder': 'controller',
+                      'monitor': 'controller'},
+    },
+    'restart': {'policy': 'never', 'max_restarts': 3},
     'common': {
         'layer_thickness': 0.04,
         'nominal_power': 250.0,
@@ -192,6 +215,9 @@ class RunConfig:
         if 'run' in sections:
             raise RunConfigError("the run section's values are the fields, not a section")
         object.__setattr__(self, 'sections', sections)
+        problem = _hosts_problem(self.section('hosts'), self.section('restart'))
+        if problem:
+            raise RunConfigError(problem)
 
     # ------------------------------------------------------------------ building
 
@@ -369,6 +395,38 @@ class RunConfig:
         return {**common, **dict(between or {}), **self.section(name)}
 
     @property
+    def split_hosts(self) -> bool:
+        """Return True when the demo's processes run on two hosts (``hosts.layout: split``)."""
+        return self.section('hosts').get('layout', 'one') == 'split'
+
+    @property
+    def placement(self) -> Dict[str, str]:
+        """Host of each of :data:`PROCESSES` (``hosts.placement`` over the defaults)."""
+        out = dict(DEFAULTS['hosts']['placement'])
+        out.update(self.section('hosts').get('placement') or {})
+        return out
+
+    @property
+    def host_names(self) -> Tuple[str, ...]:
+        """Return the hosts of :attr:`placement`, in order of first use by :data:`PROCESSES`."""
+        return tuple(dict.fromkeys(self.placement[p] for p in PROCESSES))
+
+    @property
+    def link_loss(self) -> float:
+        """Packets of the link between the hosts dropped at random [%] (split hosts only)."""
+        return float(self.section('hosts').get('link_loss', 0.0))
+
+    @property
+    def restart_policy(self) -> str:
+        """Return the supervisor's restart policy (:data:`RESTART_POLICIES`)."""
+        return str(self.section('restart').get('policy', 'never'))
+
+    @property
+    def max_restarts(self) -> int:
+        """Restarts of one process the policy allows in a run."""
+        return int(self.section('restart').get('max_restarts', 3))
+
+    @property
     def first_controlled_layer(self) -> Optional[int]:
         """First layer SILC controls; None in an open-loop run."""
         return None if self.open_loop else self.control_start
@@ -450,6 +508,50 @@ class RunConfig:
         if curve == plant.PAPER_MACHINE_CURVE:
             return "calibrated to the paper's machine: interior area ~ P^3 (PAPER_MACHINE_CURVE)"
         return f'absorptivity curve {text} (not the default; pbf plant-curve shows its curve)'
+
+
+def _keys_and_choice(name: str, values: Mapping[str, Any], key: str,
+                     choices: Sequence[str]) -> Optional[str]:
+    """Return the problem of section ``name``'s keys or of its ``key`` (one of ``choices``)."""
+    extra = set(values) - set(DEFAULTS[name])
+    if extra:
+        return f'unknown {name} keys {sorted(extra)}; valid: {sorted(DEFAULTS[name])}'
+    choice = values.get(key, DEFAULTS[name][key])
+    if choice not in choices:
+        return f"{name}.{key} must be one of {', '.join(choices)}, got {choice!r}"
+    return None
+
+
+def _hosts_problem(hosts: Mapping[str, Any], restart: Mapping[str, Any]) -> Optional[str]:
+    """Return the one-line problem of the ``hosts`` and ``restart`` sections, or None."""
+    problem = (_keys_and_choice('hosts', hosts, 'layout', HOST_LAYOUTS)
+               or _keys_and_choice('restart', restart, 'policy', RESTART_POLICIES))
+    if problem:
+        return problem
+    layout = hosts.get('layout', 'one')
+    loss = _number(hosts.get('link_loss', 0.0))
+    if loss is None or not 0 <= loss < 100:
+        return f"hosts.link_loss must be a percentage in [0, 100), got {hosts.get('link_loss')!r}"
+    if loss and layout != 'split':
+        return 'hosts.link_loss (--link-loss) needs hosts.layout: split (--hosts split)'
+    placement = hosts.get('placement') or {}
+    if not isinstance(placement, Mapping):
+        return f'hosts.placement must map processes to hosts, got {placement!r}'
+    unknown = set(placement) - set(PROCESSES)
+    if unknown:
+        return f'hosts.placement: unknown processes {sorted(unknown)}; valid: {list(PROCESSES)}'
+    merged = dict(DEFAULTS['hosts']['placement'], **placement)
+    bad = {p: h for p, h in merged.items()
+           if not (isinstance(h, str) and h.isalnum() and 0 < len(h) <= 12)}
+    if bad:
+        return f'hosts.placement: host names must be 1-12 letters or digits, got {bad}'
+    if layout == 'split' and len(set(merged.values())) != 2:
+        return ('hosts.placement must name exactly two hosts for a split layout, got '
+                f'{sorted(set(merged.values()))}')
+    count = restart.get('max_restarts', 3)
+    if isinstance(count, bool) or not isinstance(count, int) or count < 0:
+        return f'restart.max_restarts must be an integer >= 0, got {count!r}'
+    return None
 
 
 def _sections_of(data: Any, source: str) -> Dict[str, Dict[str, Any]]:

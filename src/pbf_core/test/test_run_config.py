@@ -43,6 +43,18 @@ def test_node_values_are_common_then_the_node_section():
     assert config.section('common')['hatch_spacing'] == 0.12
 
 
+def test_hosts_and_restart_sections():
+    one = RunConfig.from_mapping(None)
+    assert not one.split_hosts and one.restart_policy == 'never' and one.link_loss == 0.0
+    split = RunConfig.from_mapping({'hosts': {'layout': 'split', 'link_loss': 5,
+                                              'placement': {'voxelizer': 'controller'}},
+                                    'restart': {'policy': 'on-crash', 'max_restarts': 1}})
+    assert split.split_hosts and split.link_loss == 5.0 and split.max_restarts == 1
+    assert split.placement['voxelizer'] == 'controller' == split.placement['silc']
+    assert split.placement['sim_plant'] == 'machine'
+    assert split.host_names == ('machine', 'controller')
+
+
 def test_with_sections_updates_a_copy():
     base = RunConfig.from_mapping(None)
     tuned = base.with_sections({'silc': {'gamma': 0.3}, 'run': {'open_loop': True}})
@@ -63,6 +75,16 @@ def test_with_sections_updates_a_copy():
     ({'run': {'layer_timeout': -1}}, {}, 'run.layer_timeout of p.yaml must be a number'),
     (None, {'layers': 0}, '--layers must be an integer >= 1, got 0'),
     (None, {'control_start': -1}, '--control-start must be an integer >= 0, got -1'),
+    ({'hosts': {'layout': 'three'}}, {}, "hosts.layout must be one of one, split, got 'three'"),
+    ({'hosts': {'link_loss': 5}}, {}, 'hosts.link_loss (--link-loss) needs hosts.layout: split'),
+    ({'hosts': {'layout': 'split', 'link_loss': 100}}, {}, 'hosts.link_loss must be a percentage'),
+    ({'hosts': {'placement': {'camera': 'machine'}}}, {}, "unknown processes ['camera']"),
+    ({'hosts': {'layout': 'split', 'placement': {'silc': 'machine', 'recorder': 'machine',
+                                                 'monitor': 'machine'}}}, {},
+     "must name exactly two hosts for a split layout, got ['machine']"),
+    ({'hosts': {'placement': {'silc': 'a b'}}}, {}, 'host names must be 1-12 letters or digits'),
+    ({'restart': {'policy': 'always'}}, {}, 'restart.policy must be one of never, on-crash'),
+    ({'restart': {'max_restarts': -1}}, {}, 'restart.max_restarts must be an integer >= 0'),
 ])
 def test_bad_parameters_are_one_line_errors(data, options, message):
     with pytest.raises(RunConfigError) as err:
