@@ -36,6 +36,16 @@ if ! command -v chromium >/dev/null 2>&1; then
   fi
 fi
 
+# nftables: the split-host tests drop packets of the hosts' link with an nft rule (tc netem's
+# qdisc is not in every kernel). Root only, like those tests (skipped elsewhere, with the reason).
+if ! command -v nft >/dev/null 2>&1 && [[ $(id -u) == 0 ]] && command -v apt-get >/dev/null; then
+  echo "setup: installing nftables (Debian package) for the split-host tests"
+  export DEBIAN_FRONTEND=noninteractive
+  apt-get -y -qq install nftables >/dev/null 2>&1 || \
+    { apt-get -qq update >/dev/null 2>&1 && apt-get -y -qq install nftables >/dev/null 2>&1; } || \
+    echo "setup: nftables could not be installed; the split-host tests will be skipped"
+fi
+
 if [[ -f $venv/.pbf_stamp && $(cat "$venv/.pbf_stamp") == "$want" ]]; then
   echo "setup: venv up to date ($venv)"
   exit 0

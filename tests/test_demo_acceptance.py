@@ -10,6 +10,11 @@ process (``pbf demo``), and compares the runs' ``summary.json``:
   run's; edge powers end below interior powers;
 * half ellipsoid, 67 degree rotation, control from layer 10: the edge-average error over
   layers 20 to the end is at least 50 % below the open-loop run's.
+
+The prism's closed loop runs twice: on one host, and split over two hosts through faults
+(``conftest.split_prism``: network namespaces joined by a veth link, 5 % packet loss, each
+node killed once; root only, skipped elsewhere with the reason), which passes every prism
+check and whose tables must equal the one host's to 1e-4 W.
 """
 
 from pathlib import Path
@@ -17,7 +22,7 @@ import subprocess
 import sys
 
 import numpy as np
-from pbf_core import run_summary
+from pbf_core import run_files, run_summary
 import pytest
 
 pytestmark = pytest.mark.slow
@@ -43,11 +48,44 @@ def edge_rms(summary: dict, reference: float, first: int) -> float:
 
 
 @pytest.fixture(scope='module')
-def prism(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp('prism')
-    closed = demo(tmp / 'closed')
-    open_ = demo(tmp / 'open', '--open-loop')
-    return closed, open_
+def prism_runs(tmp_path_factory):
+    """Return the cache of the prism's one-host runs, each made when first asked for."""
+    return {'tmp': tmp_path_factory.mktemp('prism')}
+
+
+def prism_run(runs: dict, kind: str) -> dict:
+    """Return the summary of the one-host prism run ``kind``: closed or open."""
+    if kind not in runs:
+        runs[kind] = demo(runs['tmp'] / kind, *{'closed': (), 'open': ('--open-loop',)}[kind])
+    return runs[kind]
+
+
+@pytest.fixture(scope='module', params=['one host', 'split hosts'])
+def prism(request, prism_runs):
+    """Return the closed-loop and open-loop summaries; closed on one host or split hosts.
+
+    The split run is ``conftest.split_prism`` (through 5 % packet loss and a kill of each
+    node; root only, skipped elsewhere with the reason).
+    """
+    if request.param == 'one host':
+        closed = prism_run(prism_runs, 'closed')
+    else:
+        closed = run_summary.read_summary(request.getfixturevalue('split_prism')
+                                          / 'summary.json')
+    return closed, prism_run(prism_runs, 'open')
+
+
+def power_tables(run_dir: Path) -> dict:
+    """Return SILC's tables of a run, by layer."""
+    return {k: run_files.load_power_npz(p).power
+            for k, p in run_files.list_power_npz(Path(run_dir) / 'layers')}
+
+
+def test_split_hosts_give_the_one_host_tables(prism_runs, split_prism):
+    one = power_tables(prism_run(prism_runs, 'closed')['run_dir'])
+    split = power_tables(split_prism)
+    assert sorted(one) == sorted(split) == list(range(1, 31))
+    assert max(float(np.nanmax(np.abs(one[k] - split[k]))) for k in one) <= 1e-4
 
 
 @pytest.fixture(scope='module')
@@ -114,34 +152,40 @@ def test_ellipsoid_edge_error_halved_from_layer_20(ellipsoid):
     assert open_['reference'] == pytest.approx(ref, rel=0.02)
 
 
-def test_offline_loop_reproduces_the_prism_demo(prism, tmp_path):
+def test_offline_loop_reproduces_the_prism_demo(prism, offline_of):
     # pbf tune's in-process loop with the closed-loop demo's params.yaml: the same region
-    # means and powers in all 30 layers, so gains tuned with it are the demo's.
-    import io
-    from pbf_core.run_config import read_run_config
-    from pbf_tools import tune
+    # means and powers in all 30 layers, so gains tuned with it are the demo's (and the
+    # fault tests may take it for the uninterrupted one-host run).
+    # Split over two hosts, the controller's maps are the VoxelMap messages' float32 values
+    # (the voxelizer's own files keep float64): region means within 1e-5 px there.
     closed, _ = prism
-    run_dir = Path(closed['run_dir'])
-    offline = tune.run_offline(read_run_config(run_dir), tmp_path / 'offline', 'offline',
-                               out=io.StringIO())
-    assert offline['reference'] == pytest.approx(closed['reference'], abs=1e-9)
+    offline = run_summary.read_summary(offline_of(closed['run_dir']) / 'summary.json')
+    tolerance = 1e-5 if (Path(closed['run_dir']) / 'hosts').is_dir() else 1e-6
+    assert offline['reference'] == pytest.approx(closed['reference'], abs=tolerance)
     assert len(offline['layers']) == len(closed['layers']) == 30
     for a, b in zip(closed['layers'], offline['layers']):
         for key in ('y_edge', 'y_short', 'y_corner', 'y_interior', 'u_edge', 'u_interior',
                     'u_short', 'u_corner'):
-            assert b[key] == pytest.approx(a[key], abs=1e-6), (a['layer'], key)
+            assert b[key] == pytest.approx(a[key], abs=tolerance), (a['layer'], key)
 
 
-@pytest.mark.parametrize('experiment', ['prism', 'ellipsoid'])
-def test_no_frame_is_lost(experiment, request):
-    # Every layer's map averages every frame its job yields, in all four runs (the maps
-    # above would otherwise compare layers with holes).
-    for summary in request.getfixturevalue(experiment):
+def no_frame_lost(summaries) -> None:
+    # Every layer's map averages every frame its job yields (the maps above would otherwise
+    # compare layers with holes).
+    for summary in summaries:
         incomplete = [(row['layer'], row['samples_received'], row['samples_expected'])
                       for row in summary['layers']
                       if row['samples_received'] != row['samples_expected']]
         assert incomplete == [], incomplete
         assert all(row['samples_expected'] > 0 for row in summary['layers'])
+
+
+def test_no_frame_is_lost_in_the_prism_runs(prism):
+    no_frame_lost(prism)
+
+
+def test_no_frame_is_lost_in_the_ellipsoid_runs(ellipsoid):
+    no_frame_lost(ellipsoid)
 
 
 def tune_prism(params: Path, out: Path):

@@ -20,19 +20,24 @@ Run directory::
 """
 
 import argparse
+from dataclasses import dataclass
 import datetime
 import math
 import os
 from pathlib import Path
 import shutil
+import signal
 import sys
 import time
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
-from pbf_core.run_config import PARAMS_FILE, PART_DEFAULTS, PART_DIR, RunConfig, RunConfigError
+from pbf_core.run_config import (HOST_LAYOUTS, PARAMS_FILE, PART_DEFAULTS, PART_DIR,
+                                 RESTART_POLICIES, RunConfig, RunConfigError)
 import yaml
 
+from . import netns
+from .hosts import Hosts
 from .procs import allocate_domain, ProcessGroup, stop_requests, tail
 
 # /parameter_events holds every parameter change made while the build runs (for example
@@ -40,7 +45,7 @@ from .procs import allocate_domain, ProcessGroup, stop_requests, tail
 PARAMETER_EVENTS = '/parameter_events'
 # /diagnostics: every node's health about once a second (pbf_tools.diagnostics).
 TOPICS = ('/pbf/job', '/pbf/melt_pool', '/pbf/layer_done', '/pbf/voxel_map',
-          '/pbf/power_table', PARAMETER_EVENTS, '/diagnostics')
+          '/pbf/power_table', '/pbf/frame_request', PARAMETER_EVENTS, '/diagnostics')
 
 VIEW_START_TIMEOUT = 30.0
 """Longest wait [s] of ``pbf demo --view`` for the live view to serve."""
@@ -143,7 +148,9 @@ def node_parameters(config: RunConfig, name: str, run_dir: Path) -> Dict[str, An
     """Return the ROS parameters of node ``name`` for this run.
 
     The run's part, layer count and folders, and what each node needs in a demo, between the
-    ``common`` section and the node's own (:meth:`RunConfig.node_values`).
+    ``common`` section and the node's own (:meth:`RunConfig.node_values`). ``run_dir`` is
+    the folder of the node's host (:meth:`pbf_tools.hosts.Hosts.folder`: the run directory
+    on one host).
     """
     own: Dict[str, Any] = {'part': config.part, 'num_layers': config.layers}
     not_common: tuple = ()
@@ -163,7 +170,8 @@ def node_parameters(config: RunConfig, name: str, run_dir: Path) -> Dict[str, An
         # The plant's min/max_power are the laser's range (what a machine refuses to run),
         # not the controller's limits of the common section.
         not_common = ('min_power', 'max_power')
-        own.update(realtime=False, wait_for_subscribers=2)
+        own.update(realtime=False, wait_for_subscribers=2,
+                   state_dir=str(run_dir / 'plant_state'))
     return config.node_values(name, own, not_common)
 
 
@@ -189,11 +197,16 @@ def write_node_config(path: Path, node_name: str, values: Dict[str, Any],
 
 
 class Monitor:
-    """The demo's own node: watches maps and tables, and the graph."""
+    """The demo's own node: watches maps and tables, and the graph.
 
-    def __init__(self, domain_id: int, layers_dir: Path) -> None:
+    With ``save_maps`` it writes each map it receives into ``layers_dir`` (the voxelizer on
+    another host); with ``watch_jobs`` it notes when each layer's job arrived (fault drills).
+    """
+
+    def __init__(self, domain_id: int, layers_dir: Path, save_maps: bool = False,
+                 watch_jobs: bool = False) -> None:
         import rclpy
-        from pbf_interfaces.msg import LayerDone, PowerTable, VoxelMap
+        from pbf_interfaces.msg import LayerDone, LayerJob, PowerTable, VoxelMap
         from rclpy.executors import SingleThreadedExecutor
 
         from .contexts import private_context
@@ -204,7 +217,11 @@ class Monitor:
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         self.layers_dir = layers_dir
+        self.save_maps = save_maps
         self.maps: Dict[int, Any] = {}
+        # Arrival times [s, time.monotonic] of each layer's first job and map (fault drills).
+        self.job_times: Dict[int, float] = {}
+        self.map_times: Dict[int, float] = {}
         self.tables: Dict[int, Any] = {}
         self.new_maps: List[int] = []
         qos = LATCHED_SUB_QOS
@@ -213,6 +230,10 @@ class Monitor:
         # Not read: the subscription makes the monitor one of the layer_done listeners the
         # demo waits for before the first job, like the voxelizer and the recorder.
         self.node.create_subscription(LayerDone, '/pbf/layer_done', lambda msg: None, qos)
+        if watch_jobs:
+            self.node.create_subscription(
+                LayerJob, '/pbf/job',
+                lambda msg: self.job_times.setdefault(msg.layer, time.monotonic()), qos)
 
     def publishers(self) -> Dict[str, Any]:
         """Create and return publishers of the replay inputs (job, frames, layer done)."""
@@ -230,6 +251,13 @@ class Monitor:
     def _on_map(self, msg) -> None:
         if msg.layer not in self.maps:
             self.new_maps.append(msg.layer)
+            self.map_times[msg.layer] = time.monotonic()
+            if self.save_maps:
+                # The voxelizer is on another host: this host's copy of the map, as received.
+                from pbf_core.voxelize import save_layer_npz
+
+                from .conversions import layer_result_from_msg
+                save_layer_npz(layer_result_from_msg(msg), self.layers_dir)
         self.maps[msg.layer] = msg
 
     def _on_table(self, msg) -> None:
@@ -344,24 +372,38 @@ def _fmt_time(seconds: float) -> str:
 
 
 def prepare_run_dir(run_dir: Path, config: RunConfig, nodes,
-                    extra_dirs=()) -> Tuple[RunConfig, list]:
+                    extra_dirs=(), hosts: Optional[Hosts] = None) -> Tuple[RunConfig, list]:
     """Lay out a run directory; return the run's configuration and each node's command.
 
     Creates ``config/``, ``layers/``, ``silc_state/``, ``logs/`` (and ``extra_dirs``), copies
     an STL part into ``part/`` (:func:`pin_part`; the configuration returned names the
     copy), writes ``params.yaml`` and ``config/<node>.yaml`` (the parameters each node
-    declares), and refuses a directory that already holds a ``bag/``.
+    declares), and refuses a directory that already holds a ``bag/``. With split ``hosts``
+    each host's folder (``hosts/<host>/``) gets those folders and its nodes' files, and
+    ``layers``, ``bag`` and ``logs`` of the run directory are those of the monitor's host.
     """
-    for sub in ('config', 'layers', 'silc_state', 'logs') + tuple(extra_dirs):
-        (run_dir / sub).mkdir(parents=True, exist_ok=True)
     if (run_dir / 'bag').exists():
         raise DemoError(f'{run_dir / "bag"} exists already: choose a new --out directory')
+    if hosts is not None and hosts.split:
+        # Each host's folder holds its nodes' files (the nodes make their own folders); the
+        # run directory shows the monitor host's maps and tables and the recorder's bag.
+        for folder in hosts.host_folders().values():
+            (folder / 'config').mkdir(parents=True, exist_ok=True)
+        (hosts.folder('monitor') / 'layers').mkdir(exist_ok=True)
+        (run_dir / 'logs').mkdir(exist_ok=True)
+        for sub, process in (('layers', 'monitor'), ('bag', 'recorder')):
+            if not (run_dir / sub).is_symlink():
+                (run_dir / sub).symlink_to(hosts.folder(process).relative_to(run_dir) / sub)
+    else:
+        for sub in ('config', 'layers', 'silc_state', 'logs') + tuple(extra_dirs):
+            (run_dir / sub).mkdir(parents=True, exist_ok=True)
     config = pin_part(config, run_dir)
     write_run_config(run_dir, config)
     commands = []
     for name, pkg, exe, module in nodes:
-        cfg = run_dir / 'config' / f'{name}.yaml'
-        write_node_config(cfg, name, node_parameters(config, name, run_dir),
+        base = hosts.folder(name) if hosts is not None else run_dir
+        cfg = base / 'config' / f'{name}.yaml'
+        write_node_config(cfg, name, node_parameters(config, name, base),
                           declared_names(module))
         commands.append((name, ['ros2', 'run', pkg, exe, '--ros-args', '-r', f'__node:={name}',
                                 '--params-file', str(cfg)]))
@@ -420,7 +462,7 @@ def start_environment(run_dir: Path):
     return domain, ProcessGroup(run_dir / 'logs', env)
 
 
-def start_view(group: ProcessGroup, port: int, interrupted: Dict[str, bool]) -> str:
+def start_view(group: 'Supervisor', port: int, interrupted: Dict[str, bool]) -> str:
     """Start ``pbf view --port PORT`` in the run's group; return its ws:// URL once it serves.
 
     Raises
@@ -429,7 +471,7 @@ def start_view(group: ProcessGroup, port: int, interrupted: Dict[str, bool]) -> 
         When it exits or does not serve within :data:`VIEW_START_TIMEOUT`.
     """
     proc = group.start('view', [sys.executable, '-m', 'pbf_tools.cli', 'view', '--port',
-                                str(port)])
+                                str(port)], like='monitor')
     deadline = time.monotonic() + VIEW_START_TIMEOUT
     marker = 'pbf view: serving '
     while time.monotonic() < deadline and not interrupted['flag']:
@@ -442,50 +484,96 @@ def start_view(group: ProcessGroup, port: int, interrupted: Dict[str, bool]) -> 
                     f'{proc.log_path}')
 
 
+def start_hosts(config: RunConfig, run_dir: Path, domain, group: ProcessGroup,
+                out=sys.stdout):
+    """Make the run's hosts; return ``(hosts, network, handle)`` (see :mod:`pbf_tools.hosts`).
+
+    On one host nothing is made (``network`` and ``handle`` None). For a split run the
+    network namespaces are made (with the link's loss), each host's Fast DDS profiles are
+    written, the processes discover over the link (``ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET``)
+    and this thread moves to the monitor's host (``handle`` brings it back).
+    """
+    if not config.split_hosts:
+        return Hosts(config, run_dir), None, None
+    reason = netns.unavailable_reason()
+    if reason:
+        raise DemoError(f'--hosts split: {reason}')
+    network = netns.SplitNetwork(f'pbf{domain.domain_id}', config.host_names)
+    try:
+        network.create()
+        network.set_loss(config.link_loss)      # 0: the rule only counts the link's packets
+    except netns.NetnsError as exc:
+        network.destroy()
+        raise DemoError(f'--hosts split: {exc}') from None
+    hosts = Hosts(config, run_dir, network)
+    hosts.write_profiles()
+    group.env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'SUBNET'
+    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'SUBNET'
+    os.environ[FASTDDS_PROFILES_ENV] = str(hosts.profiles_file('monitor'))
+    handle = network.enter(hosts.host_of('monitor'))
+    where = ', '.join(f'{h.name} {h.address} ({h.netns})' for h in network.hosts.values())
+    loss = (f", {config.link_loss:g} % of the link's packets dropped" if config.link_loss
+            else '')
+    print(f'pbf demo: hosts {where}{loss}', file=out, flush=True)
+    return hosts, network, handle
+
+
 def run_demo(config: RunConfig, run_dir: Path, out=sys.stdout,
-             view_port: Optional[int] = None) -> int:
+             view_port: Optional[int] = None, drills: Sequence['Drill'] = ()) -> int:
     """Run the demo of ``config`` into ``run_dir``; return the exit code.
 
     With ``view_port`` the live view (``pbf view``) serves the build on that port (0: any
-    free one) and its ws:// URL is printed before the nodes start.
+    free one) and its ws:// URL is printed before the nodes start. ``drills`` are faults to
+    make during the build (:class:`Drill`); what happened is written to ``RUN/faults.json``.
     """
     num_layers = config.layers
-    bag_dir = run_dir / 'bag'
-    config, commands = prepare_run_dir(run_dir, config, NODES, ('jobs',))
     domain, group = start_environment(run_dir)
+    network = handle = None
     interrupted = {'flag': False}
+    supervisor = None
+    status = 0
+    t0 = time.monotonic()
     with stop_requests(interrupted):
         monitor = None
-        t0 = time.monotonic()
-        status = 0
         try:
+            hosts, network, handle = start_hosts(config, run_dir, domain, group, out)
+            config, commands = prepare_run_dir(run_dir, config, NODES, ('jobs',), hosts)
+            bag_dir = hosts.folder('recorder') / 'bag'
+            supervisor = Supervisor(group, config, hosts, network, out)
             mode = ('open loop' if config.open_loop
                     else f'SILC from layer {config.control_start}')
             print(f'pbf demo: {config.part}, {num_layers} layers, {mode}, ROS domain '
                   f'{domain.domain_id}, run directory {run_dir}', file=out)
-            print(f'pbf demo: from another shell: export ROS_DOMAIN_ID={domain.domain_id} '
-                  'ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST (then e.g. ros2 param set /silc '
-                  'gamma 0.25)', file=out)
+            if not config.split_hosts:
+                print(f'pbf demo: from another shell: export ROS_DOMAIN_ID={domain.domain_id} '
+                      'ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST (then e.g. ros2 param set /silc '
+                      'gamma 0.25)', file=out)
             print(f'pbf demo: plant {config.plant_description()}', file=out, flush=True)
-            monitor = Monitor(domain.domain_id, run_dir / 'layers')
+            if config.restart_policy != 'never':
+                print(f'pbf demo: restart policy {config.restart_policy} (at most '
+                      f'{config.max_restarts} restarts a process)', file=out, flush=True)
+            monitor = Monitor(domain.domain_id, hosts.folder('monitor') / 'layers',
+                              save_maps=not hosts.same_host('monitor', 'voxelizer'),
+                              watch_jobs=bool(drills))
             if view_port is not None:
-                url = start_view(group, view_port, interrupted)
+                url = start_view(supervisor, view_port, interrupted)
                 print(f'pbf demo: live view {url} (Foxglove: Open connection, Foxglove '
                       'WebSocket; layout config/foxglove_layout.json)', file=out, flush=True)
-            group.start('recorder',
-                        ['ros2', 'bag', 'record', '-o', str(bag_dir)] + list(TOPICS))
+            supervisor.start('recorder',
+                             ['ros2', 'bag', 'record', '-o', str(bag_dir)] + list(TOPICS))
             for name, cmd in commands:
-                group.start(name, cmd)
+                supervisor.start(name, cmd)
             # All nodes start at once (their start-ups overlap: ~3 s of the bridge's planning
             # among them). The bridge holds its first job until the plant, voxelizer and
             # recorder subscribe to /pbf/job, and the plant its first frame until recorder and
             # voxelizer subscribe to /pbf/melt_pool; the other topics are latched. This only
             # checks, bounded, that every node joined the graph.
-            wait_graph(monitor, group, {'/pbf/voxel_map': 3, '/pbf/layer_done': 3,
-                                        '/pbf/power_table': 1, '/pbf/job': 2,
-                                        '/pbf/melt_pool': 2}, 60.0, interrupted)
-            status = follow(monitor, group, num_layers, config.layer_timeout, t0,
-                            interrupted, out, config)
+            wait_graph(monitor, supervisor, {'/pbf/voxel_map': 3, '/pbf/layer_done': 3,
+                                             '/pbf/power_table': 1,
+                                             '/pbf/job': 2 + bool(drills),
+                                             '/pbf/melt_pool': 2}, 60.0, interrupted)
+            status = follow(monitor, supervisor, num_layers, config.layer_timeout, t0,
+                            interrupted, out, config, drills)
         except DemoError as exc:
             print(f'pbf demo: {exc}', file=sys.stderr)
             status = 1
@@ -493,6 +581,12 @@ def run_demo(config: RunConfig, run_dir: Path, out=sys.stdout,
             codes = group.stop_all(last=('recorder',))
             if monitor is not None:
                 monitor.close()
+            if supervisor is not None:
+                supervisor.write_report(run_dir / FAULTS_FILE, t0)
+            if handle is not None:
+                netns.leave(handle)
+            if network is not None:
+                network.destroy()
             domain.release()
     if codes.get('recorder') not in (0, None):
         print(f"pbf demo: the recorder exited with {codes['recorder']}:\n"
@@ -504,9 +598,132 @@ def run_demo(config: RunConfig, run_dir: Path, out=sys.stdout,
     return status
 
 
-def wait_graph(monitor: Monitor, group: ProcessGroup, need: Dict[str, int], timeout: float,
+FAULTS_FILE = 'faults.json'
+"""What the supervisor saw in a run: restarts, drills and the link's packet counters."""
+
+
+@dataclass
+class Drill:
+    """A fault to make in the middle of a layer (``pbf demo --kill``, ``--link-down``).
+
+    Attributes
+    ----------
+    kind : str
+        ``kill`` (SIGKILL of a node) or ``link_down`` (the hosts' link, split runs).
+    layer : int
+        The layer (>= 1; its middle: :func:`run_drills`; a layer mapped before its middle is
+        a missed drill, ``done`` False).
+    node : str
+        The node to kill.
+    seconds : float
+        How long the link stays down.
+    """
+
+    kind: str
+    layer: int
+    node: str = ''
+    seconds: float = 0.0
+    done: bool = False
+    t_fault: Optional[float] = None
+    t_repair: Optional[float] = None
+
+
+class Supervisor:
+    """Starts the run's processes on their hosts, watches them, restarts them by the policy.
+
+    With ``restart.policy: on-crash`` a node killed by a signal it did not ask for (SIGKILL,
+    SIGSEGV, the OOM killer) is started again with the same command, at most
+    ``restart.max_restarts`` times; any other exit (an error, a refused parameter, a full
+    disk) ends the demo with the node's log tail, as a restart would only fail again. The
+    recorder is not restarted: a bag cut by a kill cannot be continued.
+    """
+
+    def __init__(self, group: ProcessGroup, config: RunConfig, hosts: Hosts, network,
+                 out=sys.stdout) -> None:
+        self.group = group
+        self.config = config
+        self.hosts = hosts
+        self.network = network
+        self.out = out
+        self.restarts: Dict[str, int] = {}
+        self.events: List[Dict[str, Any]] = []
+        self.drills: List[Drill] = []
+
+    def start(self, name: str, cmd: Sequence[str], like: Optional[str] = None):
+        """Start process ``name`` on its host (that of process ``like``); return it."""
+        where = like or name
+        env = {}
+        if self.hosts.split:
+            env[FASTDDS_PROFILES_ENV] = str(self.hosts.profiles_file(where))
+        return self.group.start(name, self.hosts.command(where, cmd), env)
+
+    def check(self) -> None:
+        """Restart a node killed by a signal (policy permitting); else raise DemoError."""
+        dead = self.group.dead()
+        if dead is None:
+            return
+        code = dead.popen.returncode
+        allowed = (self.config.restart_policy == 'on-crash' and code is not None and code < 0
+                   and dead.name != 'recorder'
+                   and self.restarts.get(dead.name, 0) < self.config.max_restarts)
+        from .noderun import FATAL_EXIT
+        if not allowed and code == FATAL_EXIT:
+            errors = [ln for ln in tail(dead.log_path, 10).splitlines() if 'ERROR' in ln]
+            why = errors[-1].split(']: ', 1)[-1] if errors else f'see {dead.log_path}'
+            raise DemoError(f'{dead.name} stopped: {why}')
+        if not allowed:
+            raise DemoError(f'{dead.name} exited with code {code}; '
+                            f'last lines of {dead.log_path}:\n{tail(dead.log_path)}')
+        n = self.restarts[dead.name] = self.restarts.get(dead.name, 0) + 1
+        try:
+            signame = signal.Signals(-code).name
+        except ValueError:
+            signame = f'signal {-code}'
+        print(f'pbf demo: {dead.name} was killed ({signame}); restarting it ({n} of '
+              f'{self.config.max_restarts})', file=self.out, flush=True)
+        self.group.restart(dead)
+        self.events.append({'event': 'restart', 'node': dead.name, 'signal': signame,
+                            't': time.monotonic()})
+
+    @property
+    def log_dir(self) -> Path:
+        """Return the folder of the processes' logs."""
+        return self.group.log_dir
+
+    def kill(self, name: str) -> None:
+        """SIGKILL process ``name`` (a drill)."""
+        proc = next(p for p in self.group.procs if p.name == name)
+        os.killpg(proc.popen.pid, signal.SIGKILL)
+        proc.popen.wait(10.0)
+
+    def write_report(self, path: Path, t0: float) -> None:
+        """Write what happened (restarts, drills, the link's counters) as JSON."""
+        import json
+        data = {
+            # time.time() at t0: the bag's receive stamps [ns since the epoch] are on it.
+            'wall_t0': time.time() - (time.monotonic() - t0),
+            'restarts': dict(self.restarts),
+            'events': [{**e, 't': e['t'] - t0} for e in self.events],
+            'drills': [{'kind': d.kind, 'layer': d.layer, 'node': d.node,
+                        'seconds': d.seconds, 'done': d.done,
+                        't_fault': None if d.t_fault is None else d.t_fault - t0,
+                        't_repair': None if d.t_repair is None else d.t_repair - t0}
+                       for d in self.drills],
+            'link': (self.network.counters() if self.network is not None else None),
+            'link_loss': self.config.link_loss if self.hosts.split else None,
+        }
+        try:
+            path.write_text(json.dumps(data, indent=1))
+        except OSError as exc:
+            print(f'pbf demo: cannot write {path}: {exc}', file=sys.stderr)
+
+
+def wait_graph(monitor: Monitor, group, need: Dict[str, int], timeout: float,
                interrupted: Dict[str, bool]) -> None:
-    """Spin until every topic in ``need`` has that many subscriptions (bounded)."""
+    """Spin until every topic in ``need`` has that many subscriptions (bounded).
+
+    ``group`` is the run's ProcessGroup or :class:`Supervisor` (checked for dead processes).
+    """
     deadline = time.monotonic() + timeout
     while True:
         missing = {t: n for t, n in need.items() if monitor.subscribers(t) < n}
@@ -520,8 +737,11 @@ def wait_graph(monitor: Monitor, group: ProcessGroup, need: Dict[str, int], time
         monitor.spin(0.1)
 
 
-def check_alive(group: ProcessGroup) -> None:
-    """Raise DemoError with the log tail of a process that died."""
+def check_alive(group) -> None:
+    """Raise DemoError with the log tail of a process that died (a Supervisor may restart)."""
+    if isinstance(group, Supervisor):
+        group.check()
+        return
     dead = group.dead()
     if dead is not None:
         raise DemoError(f'{dead.name} exited with code {dead.popen.returncode}; '
@@ -583,24 +803,40 @@ def progress_line(msg, num_layers: int, elapsed: float, reference: Optional[floa
             f'eta {_fmt_time(eta)} | {errs}{missing}')
 
 
-def follow(monitor: Monitor, group: ProcessGroup, num_layers: int, layer_timeout: float,
-           t0: float, interrupted: Dict[str, bool], out, config: RunConfig) -> int:
-    """Follow the build until the table for ``num_layers`` is out; print progress."""
+def follow(monitor: Monitor, group, num_layers: int, layer_timeout: float,
+           t0: float, interrupted: Dict[str, bool], out, config: RunConfig,
+           drills: Sequence[Drill] = ()) -> int:
+    """Follow the build until the table for ``num_layers`` is out; print progress.
+
+    ``drills`` (with a :class:`Supervisor` as ``group``) are made in the middle of their
+    layers: a node killed, or the hosts' link taken down and, after its seconds, up again.
+    """
     from pbf_core import regions
 
     from .conversions import grid_from_msg
     last_event = time.monotonic()
     reference = None
     part = config.make_part()
+    pending = list(drills)
+    if isinstance(group, Supervisor):
+        group.drills = list(drills)
     while True:
-        monitor.spin(0.2)
+        busy = pending or any(d.kind == 'link_down' and d.t_repair is None for d in drills)
+        monitor.spin(0.02 if busy else 0.2)
         check_alive(group)
+        if drills:
+            pending = run_drills(monitor, group, pending, out)
         if interrupted['flag']:
             print('pbf demo: interrupted, stopping every process', file=out)
             return 130
         while monitor.new_maps:
             layer = monitor.new_maps.pop(0)
             last_event = time.monotonic()
+            if isinstance(group, Supervisor):
+                msg = monitor.maps[layer]
+                group.events.append({'event': 'map', 'layer': layer, 't': last_event,
+                                     'received': int(msg.samples_received),
+                                     'expected': int(msg.samples_expected)})
             reference = latest_reference(monitor.layers_dir) or reference
             msg = monitor.maps[layer]
             angle = config.hatch_angle(layer, part)
@@ -614,6 +850,92 @@ def follow(monitor: Monitor, group: ProcessGroup, num_layers: int, layer_timeout
             raise DemoError(f'no voxel map for {layer_timeout:.0f} s; errors logged:\n'
                             + (logged_errors(group.log_dir) or '(none)')
                             + f'\nlogs in {group.log_dir}')
+
+
+def scan_time(monitor: Monitor, before: int) -> Optional[float]:
+    """Return the shortest time [s] from a layer's job to its map, of the layers < ``before``.
+
+    The shortest, not the last: a layer with a restart or a link down in it lasts longer
+    than the plant's own layer time. None until one layer has its job and map.
+    """
+    times = [monitor.map_times[k] - monitor.job_times[k] for k in monitor.map_times
+             if k < before and k in monitor.job_times]
+    return min(times) if times else None
+
+
+def run_drills(monitor: Monitor, supervisor: 'Supervisor', pending: List[Drill],
+               out) -> List[Drill]:
+    """Make the drills whose layer is half done; return those still pending.
+
+    A drill of layer L is made half a scan (:func:`scan_time`) after the job of layer L
+    arrived: the frames of a layer take most of the time from its job to its map.
+    ``faults.json`` keeps the time of each fault, and the tests check against the bag that
+    frames of the layer were recorded on both sides of it.
+    """
+    now = time.monotonic()
+    for drill in [d for d in supervisor.drills if d.kind == 'link_down' and d.done
+                  and d.t_repair is None and now >= d.t_fault + d.seconds]:
+        supervisor.network.link_up()
+        drill.t_repair = time.monotonic()
+        print(f'pbf demo: drill: the link is up again after {drill.t_repair - drill.t_fault:.1f}'
+              ' s', file=out, flush=True)
+    left = []
+    for drill in pending:
+        if drill.layer in monitor.maps:     # the layer ended before its middle was reached
+            print(f'pbf demo: drill missed: layer {drill.layer} was mapped before its middle',
+                  file=out, flush=True)
+            continue
+        start = monitor.job_times.get(drill.layer)
+        period = scan_time(monitor, drill.layer)
+        if start is None or period is None or now < start + period / 2:
+            left.append(drill)
+            continue
+        drill.t_fault = time.monotonic()
+        drill.done = True
+        if drill.kind == 'kill':
+            print(f'pbf demo: drill: kill -9 {drill.node} in the middle of layer {drill.layer}',
+                  file=out, flush=True)
+            supervisor.kill(drill.node)
+        else:
+            print(f'pbf demo: drill: the link down for {drill.seconds:g} s in the middle of '
+                  f'layer {drill.layer}', file=out, flush=True)
+            supervisor.network.link_down()
+    return left
+
+
+def parse_drills(kills: Sequence[str], link_down: Sequence[str], config: RunConfig) -> List[Drill]:
+    """Return the drills of ``--kill NODE@LAYER`` and ``--link-down LAYER:SECONDS`` options.
+
+    Raises
+    ------
+    DemoError
+        On a malformed option, an unknown node, a layer outside 1 .. layers - 1, or a link
+        drill without split hosts.
+    """
+    nodes = [n for n, *_ in NODES]
+    out = []
+    for text in kills:
+        node, _, layer = text.partition('@')
+        if node not in nodes or not layer.isdigit():
+            raise DemoError(f'--kill must be NODE@LAYER with NODE one of {", ".join(nodes)}, '
+                            f'got {text!r}')
+        out.append(Drill('kill', int(layer), node=node))
+    for text in link_down:
+        layer, _, seconds = text.partition(':')
+        try:
+            secs = float(seconds)
+        except ValueError:
+            secs = -1.0
+        if not layer.isdigit() or not 0 < secs <= 60:
+            raise DemoError(f'--link-down must be LAYER:SECONDS (0 < SECONDS <= 60), got '
+                            f'{text!r}')
+        if not config.split_hosts:
+            raise DemoError('--link-down needs --hosts split')
+        out.append(Drill('link_down', int(layer), seconds=secs))
+    for drill in out:
+        if not 1 <= drill.layer < config.layers:
+            raise DemoError(f'a drill layer must be in 1..{config.layers - 1}, got {drill.layer}')
+    return out
 
 
 def finish_run(run_dir: Path, out) -> None:
@@ -657,17 +979,43 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='serve the build live to Foxglove (pbf view) and print its URL')
     parser.add_argument('--view-port', type=int, default=8765,
                         help='port of the live view (8765; 0: any free one)')
+    parser.add_argument('--hosts', choices=HOST_LAYOUTS,
+                        help='one host (default) or split: the machine and controller '
+                        'processes in two network namespaces joined by a veth link (root)')
+    parser.add_argument('--link-loss', type=float, metavar='PERCENT',
+                        help="drop this share of the link's packets at random (split)")
+    parser.add_argument('--restart', choices=RESTART_POLICIES,
+                        help='restart policy of the supervisor (default never)')
+    parser.add_argument('--kill', action='append', default=[], metavar='NODE@LAYER',
+                        help='fault drill: kill -9 NODE in the middle of LAYER (repeatable)')
+    parser.add_argument('--link-down', action='append', default=[], metavar='LAYER:SECONDS',
+                        help='fault drill: the link down for SECONDS in the middle of LAYER')
 
 
 def main(args: argparse.Namespace) -> int:
     """Entry of ``pbf demo``."""
     try:
         config = build_params(args)
+        over: Dict[str, Dict[str, Any]] = {}
+        if args.hosts:
+            over.setdefault('hosts', {})['layout'] = args.hosts
+        if args.link_loss is not None:
+            over.setdefault('hosts', {})['link_loss'] = args.link_loss
+        if args.restart:
+            over['restart'] = {'policy': args.restart}
+        if over:
+            hosts = dict(config.section('hosts'), **over.get('hosts', {}))
+            restart = dict(config.section('restart'), **over.get('restart', {}))
+            try:
+                config = config.with_sections({'hosts': hosts, 'restart': restart})
+            except RunConfigError as exc:
+                raise DemoError(str(exc)) from None
+        drills = parse_drills(args.kill, args.link_down, config)
         run_dir = Path(args.out) if args.out else default_run_dir(config.part)
         if not 0 <= args.view_port <= 65535:
             raise DemoError(f'--view-port must be 0..65535, got {args.view_port}')
         return run_demo(config, run_dir.resolve(),
-                        view_port=args.view_port if args.view else None)
+                        view_port=args.view_port if args.view else None, drills=drills)
     except DemoError as exc:
         print(f'pbf demo: {exc}', file=sys.stderr)
         return 2

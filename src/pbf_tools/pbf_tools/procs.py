@@ -100,6 +100,7 @@ class Managed:
     popen: subprocess.Popen
     log: IO = field(repr=False)
     expected_exit: bool = False
+    env: Dict[str, str] = field(default_factory=dict, repr=False)
 
 
 def tail(path: Path, lines: int = 25) -> str:
@@ -147,22 +148,30 @@ class ProcessGroup:
         self.env[SUPERVISOR_ENV] = str(os.getpid())
         self.procs: List[Managed] = []
 
-    def start(self, name: str, cmd: Sequence[str]) -> Managed:
+    def start(self, name: str, cmd: Sequence[str],
+              env: Optional[Dict[str, str]] = None) -> Managed:
         """Start ``cmd`` as ``name`` in a session of its own, output to its log file.
 
-        The process gets SIGTERM if this one dies without stopping it
-        (:mod:`pbf_tools.orphans`). The kernel ties that to the *thread* that starts it, so
-        start processes from a thread that outlives them (the main thread, as the demo, the
-        replay and the tests do).
+        ``env`` adds to (or overrides) the group's environment for this process. The process
+        gets SIGTERM if this one dies without stopping it (:mod:`pbf_tools.orphans`). The
+        kernel ties that to the *thread* that starts it, so start processes from a thread
+        that outlives them (the main thread, as the demo, the replay and the tests do).
         """
         log_path = self.log_dir / f'{name}.log'
         log = open(log_path, 'ab')
         popen = subprocess.Popen(guard_command(cmd), stdout=log, stderr=subprocess.STDOUT,
-                                 stdin=subprocess.DEVNULL, env=self.env,
+                                 stdin=subprocess.DEVNULL, env={**self.env, **(env or {})},
                                  start_new_session=True)
-        proc = Managed(name, list(cmd), log_path, popen, log)
+        proc = Managed(name, list(cmd), log_path, popen, log, env=dict(env or {}))
         self.procs.append(proc)
         return proc
+
+    def restart(self, proc: Managed) -> Managed:
+        """Start a process that exited again, with its command and environment (same log)."""
+        proc.expected_exit = True
+        proc.log.close()
+        self.procs.remove(proc)
+        return self.start(proc.name, proc.cmd, proc.env)
 
     def dead(self) -> Optional[Managed]:
         """Return a process that exited although it was not asked to, or None."""
