@@ -19,16 +19,24 @@ prebuilt) and its LayerDone, then waits for the VoxelMap. Reported:
 * ``layer_end_to_power_table_ms``: LayerDone published -> PowerTable received (voxelizer
   map and npz, then a SILC node's update, state and table files) for the largest layer;
   baseline the 100 ms target.
+
+:func:`measure` with ``split=True`` (``--raw --split``) runs the voxelizer and SILC on another
+host, over a veth link between two network namespaces (``bench/bench_hosts.py``).
 """
 
+import json
+import os
+from pathlib import Path
 import sys
+import tempfile
 import time
 
 from benchlib import constant_job, cpu_seconds, emit, RosPeer
 import numpy as np
 
 
-def main() -> None:
+def measure(split: bool = False) -> dict:
+    """Return the four measurements; with ``split`` the nodes run across a veth link."""
     from rclpy.serialization import serialize_message
 
     from pbf_core.geometry import half_ellipsoid
@@ -41,8 +49,21 @@ def main() -> None:
     scan = ScanParams(voxel_size=0.5)
     grid = part_grid(part, 0.5, 1.0)
     layers = [part.largest_layer()] + [1, 2, 3, 4]
-    peer = RosPeer('bench_vox_', 'bench_voxelizer')
+    net = handle = None
+    if split:
+        from pbf_tools import netns
+        from pbf_tools.hosts import split_fastdds_profiles
+        net = netns.SplitNetwork(f'b{os.getpid() % 10 ** 6}').create()
+        net.set_loss(0)
+        profile = Path(tempfile.mkdtemp(prefix='bench_hosts_')) / 'fastdds_profiles.xml'
+        profile.write_text(split_fastdds_profiles([h.address for h in net.hosts.values()]))
+        os.environ['FASTRTPS_DEFAULT_PROFILES_FILE'] = str(profile)   # read once a process
+        handle = net.enter('machine')
+    peer = RosPeer('bench_vox_', 'bench_voxelizer', 'SUBNET' if split else 'LOCALHOST')
     node, ex, tmp, group = peer.node, peer.executor, peer.tmp, peer.group
+
+    def on_host(cmd):
+        return net.command('controller', cmd) if net is not None else cmd
     maps = {}
     node.create_subscription(VoxelMap, '/pbf/voxel_map', lambda m: maps.update({m.layer: m}),
                              LATCHED_QOS)
@@ -55,10 +76,12 @@ def main() -> None:
     pub_done = node.create_publisher(LayerDone, '/pbf/layer_done', LATCHED_QOS)
     rng = np.random.default_rng(0)
     try:
-        proc = group.start('voxelizer', ['ros2', 'run', 'pbf_voxelizer', 'voxelizer_node',
-                                         '--ros-args', '-p', f'output_dir:={tmp / "layers"}'])
-        group.start('silc', ['ros2', 'run', 'pbf_silc', 'silc_node', '--ros-args', '-p',
-                             f'state_dir:={tmp / "silc"}', '-p', 'start_layer:=0'])
+        proc = group.start('voxelizer', on_host([
+            'ros2', 'run', 'pbf_voxelizer', 'voxelizer_node', '--ros-args', '-p',
+            f'output_dir:={tmp / "layers"}']))
+        group.start('silc', on_host(['ros2', 'run', 'pbf_silc', 'silc_node', '--ros-args',
+                                     '-p', f'state_dir:={tmp / "silc"}', '-p',
+                                     'start_layer:=0']))
         deadline = time.monotonic() + 60
         while (pub_frame.get_subscription_count() < 1 or pub_job.get_subscription_count() < 1
                or node.count_publishers('/pbf/power_table') < 1):
@@ -72,6 +95,7 @@ def main() -> None:
         for layer in layers:
             plan, job = constant_job(part, grid, layer, scan, tmp)
             sha = job.sha256
+            job.job_data = Path(job.job_path).read_bytes()   # the other host has no file
             pub_job.publish(job)
             frames = [serialize_message(frame_msg(
                 layer, k, (rng.random((64, 64)) * 120).astype(np.uint8)))
@@ -117,17 +141,29 @@ def main() -> None:
                 busy += t1 - t0
                 total_frames += plan.num_samples
                 cpu += cpu_seconds(proc.popen.pid) - cpu0
-        fps = total_frames / busy
-        emit('voxelizer_node_fps', round(fps), 'frames/s', 2000, round(fps / 2000, 2))
-        per_k = cpu / total_frames * 1000
-        emit('voxelizer_node_cpu_per_1000_frames', round(per_k, 4), 's', 0.5,
-             round(per_k / 0.5, 3))
-        emit('voxelizer_layer_end_ms', round(1e3 * latency, 1), 'ms', 100.0,
-             round(1e3 * latency / 100.0, 3))
-        emit('layer_end_to_power_table_ms', round(1e3 * to_table, 1), 'ms', 100.0,
-             round(1e3 * to_table / 100.0, 3))
+        return {'fps': total_frames / busy, 'cpu_per_1000': cpu / total_frames * 1000,
+                'layer_end_ms': 1e3 * latency, 'to_table_ms': 1e3 * to_table}
     finally:
         peer.close()
+        if handle is not None:
+            netns.leave(handle)
+        if net is not None:
+            net.destroy()
+
+
+def main() -> None:
+    """Print the four measurements on one host (``--raw [--split]``: :func:`measure`'s dict)."""
+    if '--raw' in sys.argv:
+        print(json.dumps(measure(split='--split' in sys.argv)), flush=True)
+        return
+    r = measure()
+    emit('voxelizer_node_fps', round(r['fps']), 'frames/s', 2000, round(r['fps'] / 2000, 2))
+    emit('voxelizer_node_cpu_per_1000_frames', round(r['cpu_per_1000'], 4), 's', 0.5,
+         round(r['cpu_per_1000'] / 0.5, 3))
+    emit('voxelizer_layer_end_ms', round(r['layer_end_ms'], 1), 'ms', 100.0,
+         round(r['layer_end_ms'] / 100.0, 3))
+    emit('layer_end_to_power_table_ms', round(r['to_table_ms'], 1), 'ms', 100.0,
+         round(r['to_table_ms'] / 100.0, 3))
 
 
 if __name__ == '__main__':

@@ -63,13 +63,16 @@ class RosPeer:
     ----------
     tmp : Path
         A new temporary folder (``logs/`` holds the processes' output).
+    discovery : str
+        ``ROS_AUTOMATIC_DISCOVERY_RANGE`` of the node and the processes (``SUBNET`` across
+        network namespaces).
     group : pbf_tools.procs.ProcessGroup
         Processes started on the domain (stopped by :meth:`close`).
     node, executor : rclpy objects
         This process's node (:func:`ros_peer`), spun by :meth:`spin_until`.
     """
 
-    def __init__(self, prefix: str, name: str) -> None:
+    def __init__(self, prefix: str, name: str, discovery: str = 'LOCALHOST') -> None:
         import os
         from pathlib import Path
         import tempfile
@@ -78,8 +81,8 @@ class RosPeer:
         self.domain = allocate_domain()
         self.tmp = Path(tempfile.mkdtemp(prefix=prefix))
         env = dict(os.environ, ROS_DOMAIN_ID=str(self.domain.domain_id),
-                   ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
-        os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+                   ROS_AUTOMATIC_DISCOVERY_RANGE=discovery)
+        os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = discovery
         self.group = ProcessGroup(self.tmp / 'logs', env)
         self.context, self.node, self.executor = ros_peer(self.domain.domain_id, name)
 

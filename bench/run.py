@@ -12,7 +12,9 @@ order, so that a rerun changes the figures and the header only. A benchmark adde
 
 ``-k WORD`` runs only the files whose name contains WORD; other arguments are passed to
 every benchmark (``--quick`` to those that have it). Either leaves the README alone
-(``--readme FILE`` writes the table of that run into FILE instead). The runner adds
+(``--readme FILE`` writes the table of that run into FILE instead), but ``-k WORD --update``
+puts the rows of the files it ran into the README's table in place of theirs (the others
+kept as they were), and says in the header line when they were measured. The runner adds
 ``src/pbf_core`` to ``PYTHONPATH`` when ``pbf_core`` is not importable, and exits non-zero,
 without touching the README, if any benchmark fails.
 """
@@ -88,6 +90,32 @@ def table(results: Dict[str, List[Dict[str, object]]], host: str, date: str) -> 
     return '\n'.join(lines)
 
 
+def table_rows(text: str) -> Dict[str, List[Dict[str, object]]]:
+    """Return the rows of a README's table, by benchmark file (the figures as written)."""
+    rows: Dict[str, List[Dict[str, object]]] = {}
+    if BEGIN not in text or END not in text:
+        return rows
+    for line in text.split(BEGIN, 1)[1].split(END, 1)[0].splitlines():
+        cells = [c.strip() for c in line.strip().strip('|').split('|')]
+        if len(cells) == len(FIELDS) + 1 and cells[0].startswith('`'):
+            rows.setdefault(cells[0].strip('`'), []).append(
+                dict(zip(FIELDS, [cells[1].strip('`')] + cells[2:])))
+    return rows
+
+
+def updated_table(readme: pathlib.Path, results: Dict[str, List[Dict[str, object]]],
+                  host: str, date: str) -> str:
+    """Return the README's table with the rows of ``results`` in place of their files'."""
+    old = readme.read_text() if readme.is_file() else ''
+    rows = {**table_rows(old), **results}
+    head = old.split(BEGIN, 1)[1].split(END, 1)[0].strip().splitlines()[0] if BEGIN in old \
+        else f'Measured on {host}, {date}, by `make bench`.'
+    head = re.sub(r' \(rows of .*\)\.$', '.', head)
+    names = ', '.join(f'`{n}`' for n in sorted(results))
+    text = table(rows, host, date).split('\n', 1)[1]
+    return f'{head[:-1]} (rows of {names}: {date}, `bench/run.py -k ... --update`).\n' + text
+
+
 def write_table(readme: pathlib.Path, text: str) -> None:
     """Put ``text`` between the markers of ``readme`` (appended with them when absent)."""
     old = readme.read_text() if readme.is_file() else ''
@@ -125,8 +153,14 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument('--readme', type=pathlib.Path, default=None,
                         help='file to write the table into (default: bench/README.md after '
                         'a full run with no other arguments; none otherwise)')
+    parser.add_argument('--update', action='store_true',
+                        help="with -k: put the rows of the benchmarks run into the README's "
+                        'table, in place of theirs')
     args, extra = parser.parse_known_args(argv)
-    readme = args.readme if args.readme is not None else (None if args.k or extra else README)
+    if args.update and not args.k:
+        parser.error('--update goes with -k (a full run writes the whole table)')
+    readme = args.readme if args.readme is not None else (
+        README if args.update or not (args.k or extra) else None)
     env = dict(os.environ)
     if importlib.util.find_spec('pbf_core') is None:
         src = str(REPO / 'src' / 'pbf_core')
@@ -146,7 +180,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
               file=sys.stderr)
         return 1
     if readme is not None:
-        write_table(readme, table(results, machine(), date))
+        write_table(readme, updated_table(readme, results, machine(), date) if args.update
+                    else table(results, machine(), date))
         print(f'# table written to {readme}', file=sys.stderr)
     return 0
 
