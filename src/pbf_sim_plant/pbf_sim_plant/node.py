@@ -427,6 +427,7 @@ class SimPlant(Node):
         t0, period_ns = self.last_sent[3], self.last_sent[4]
         stop = self.worker.stop_event
         progress.phase = 'publishing'
+        self.get_logger().info(f'layer {layer}: publishing {result.num_samples} frames')
         self.images.start_layer(sample_rate)
         for k in range(result.num_samples):
             if realtime:

@@ -25,6 +25,7 @@ import datetime
 import math
 import os
 from pathlib import Path
+import re
 import shutil
 import signal
 import sys
@@ -200,13 +201,12 @@ class Monitor:
     """The demo's own node: watches maps and tables, and the graph.
 
     With ``save_maps`` it writes each map it receives into ``layers_dir`` (the voxelizer on
-    another host); with ``watch_jobs`` it notes when each layer's job arrived (fault drills).
+    another host).
     """
 
-    def __init__(self, domain_id: int, layers_dir: Path, save_maps: bool = False,
-                 watch_jobs: bool = False) -> None:
+    def __init__(self, domain_id: int, layers_dir: Path, save_maps: bool = False) -> None:
         import rclpy
-        from pbf_interfaces.msg import LayerDone, LayerJob, PowerTable, VoxelMap
+        from pbf_interfaces.msg import LayerDone, PowerTable, VoxelMap
         from rclpy.executors import SingleThreadedExecutor
 
         from .contexts import private_context
@@ -219,9 +219,7 @@ class Monitor:
         self.layers_dir = layers_dir
         self.save_maps = save_maps
         self.maps: Dict[int, Any] = {}
-        # Arrival times [s, time.monotonic] of each layer's first job and map (fault drills).
-        self.job_times: Dict[int, float] = {}
-        self.map_times: Dict[int, float] = {}
+        self.map_times: Dict[int, float] = {}       # arrival [s, time.monotonic] of each map
         self.tables: Dict[int, Any] = {}
         self.new_maps: List[int] = []
         qos = LATCHED_SUB_QOS
@@ -230,10 +228,6 @@ class Monitor:
         # Not read: the subscription makes the monitor one of the layer_done listeners the
         # demo waits for before the first job, like the voxelizer and the recorder.
         self.node.create_subscription(LayerDone, '/pbf/layer_done', lambda msg: None, qos)
-        if watch_jobs:
-            self.node.create_subscription(
-                LayerJob, '/pbf/job',
-                lambda msg: self.job_times.setdefault(msg.layer, time.monotonic()), qos)
 
     def publishers(self) -> Dict[str, Any]:
         """Create and return publishers of the replay inputs (job, frames, layer done)."""
@@ -553,8 +547,7 @@ def run_demo(config: RunConfig, run_dir: Path, out=sys.stdout,
                 print(f'pbf demo: restart policy {config.restart_policy} (at most '
                       f'{config.max_restarts} restarts a process)', file=out, flush=True)
             monitor = Monitor(domain.domain_id, hosts.folder('monitor') / 'layers',
-                              save_maps=not hosts.same_host('monitor', 'voxelizer'),
-                              watch_jobs=bool(drills))
+                              save_maps=not hosts.same_host('monitor', 'voxelizer'))
             if view_port is not None:
                 url = start_view(supervisor, view_port, interrupted)
                 print(f'pbf demo: live view {url} (Foxglove: Open connection, Foxglove '
@@ -569,8 +562,7 @@ def run_demo(config: RunConfig, run_dir: Path, out=sys.stdout,
             # voxelizer subscribe to /pbf/melt_pool; the other topics are latched. This only
             # checks, bounded, that every node joined the graph.
             wait_graph(monitor, supervisor, {'/pbf/voxel_map': 3, '/pbf/layer_done': 3,
-                                             '/pbf/power_table': 1,
-                                             '/pbf/job': 2 + bool(drills),
+                                             '/pbf/power_table': 1, '/pbf/job': 2,
                                              '/pbf/melt_pool': 2}, 60.0, interrupted)
             status = follow(monitor, supervisor, num_layers, config.layer_timeout, t0,
                             interrupted, out, config, drills)
@@ -611,8 +603,8 @@ class Drill:
     kind : str
         ``kill`` (SIGKILL of a node) or ``link_down`` (the hosts' link, split runs).
     layer : int
-        The layer (>= 1; its middle: :func:`run_drills`; a layer mapped before its middle is
-        a missed drill, ``done`` False).
+        The layer (>= 1; its middle: :func:`run_drills`; a layer sent before its middle
+        was seen is a missed drill, ``done`` False).
     node : str
         The node to kill.
     seconds : float
@@ -648,6 +640,7 @@ class Supervisor:
         self.restarts: Dict[str, int] = {}
         self.events: List[Dict[str, Any]] = []
         self.drills: List[Drill] = []
+        self.plant_watch = PlantWatch(group.log_dir / 'sim_plant.log')
 
     def start(self, name: str, cmd: Sequence[str], like: Optional[str] = None):
         """Start process ``name`` on its host (that of process ``like``); return it."""
@@ -825,7 +818,7 @@ def follow(monitor: Monitor, group, num_layers: int, layer_timeout: float,
         monitor.spin(0.02 if busy else 0.2)
         check_alive(group)
         if drills:
-            pending = run_drills(monitor, group, pending, out)
+            pending = run_drills(group, pending, out)
         if interrupted['flag']:
             print('pbf demo: interrupted, stopping every process', file=out)
             return 130
@@ -852,25 +845,56 @@ def follow(monitor: Monitor, group, num_layers: int, layer_timeout: float,
                             + f'\nlogs in {group.log_dir}')
 
 
-def scan_time(monitor: Monitor, before: int) -> Optional[float]:
-    """Return the shortest time [s] from a layer's job to its map, of the layers < ``before``.
+PUBLISHING = re.compile(r'layer (\d+): publishing (\d+) frames')
+"""The sim plant's log line when it starts to send a layer's frames."""
 
-    The shortest, not the last: a layer with a restart or a link down in it lasts longer
-    than the plant's own layer time. None until one layer has its job and map.
+PUBLISHED = re.compile(r'layer (\d+): \d+ frames, scan .* publish ([0-9.]+) s')
+"""The sim plant's log line when a layer's frames and LayerDone are acknowledged."""
+
+
+class PlantWatch:
+    """Follows the sim plant's log: when each layer's frames started, how long sending took.
+
+    The log is the supervisor's own capture of the plant's output (``logs/sim_plant.log``),
+    read as it grows; ``started[l]`` is when the line of layer l's first frame was seen
+    [s, time.monotonic], ``publish_s[l]`` the plant's own time for sending layer l.
     """
-    times = [monitor.map_times[k] - monitor.job_times[k] for k in monitor.map_times
-             if k < before and k in monitor.job_times]
-    return min(times) if times else None
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.offset = 0
+        self.rest = ''
+        self.started: Dict[int, float] = {}
+        self.publish_s: Dict[int, float] = {}
+
+    def poll(self) -> None:
+        """Read what the log gained since the last call."""
+        try:
+            with open(self.path, 'rb') as f:
+                f.seek(self.offset)
+                data = f.read()
+        except OSError:
+            return
+        self.offset += len(data)
+        lines = (self.rest + data.decode(errors='replace')).split('\n')
+        self.rest = lines.pop()
+        now = time.monotonic()
+        for line in lines:
+            found = PUBLISHING.search(line)
+            if found:
+                self.started.setdefault(int(found.group(1)), now)
+            found = PUBLISHED.search(line)
+            if found:
+                self.publish_s[int(found.group(1))] = float(found.group(2))
 
 
-def run_drills(monitor: Monitor, supervisor: 'Supervisor', pending: List[Drill],
-               out) -> List[Drill]:
-    """Make the drills whose layer is half done; return those still pending.
+def run_drills(supervisor: 'Supervisor', pending: List[Drill], out) -> List[Drill]:
+    """Make the drills whose layer is half sent; return those still pending.
 
-    A drill of layer L is made half a scan (:func:`scan_time`) after the job of layer L
-    arrived: the frames of a layer take most of the time from its job to its map.
-    ``faults.json`` keeps the time of each fault, and the tests check against the bag that
-    frames of the layer were recorded on both sides of it.
+    A drill of layer L is made when the plant has been sending the frames of layer L for half
+    the time it took to send layer L - 1 (:class:`PlantWatch`: the plant simulates a layer,
+    then sends its frames). ``faults.json`` keeps the time of each fault; the tests check
+    against the bag that frames of its layer were received both before and after it.
     """
     now = time.monotonic()
     for drill in [d for d in supervisor.drills if d.kind == 'link_down' and d.done
@@ -879,15 +903,19 @@ def run_drills(monitor: Monitor, supervisor: 'Supervisor', pending: List[Drill],
         drill.t_repair = time.monotonic()
         print(f'pbf demo: drill: the link is up again after {drill.t_repair - drill.t_fault:.1f}'
               ' s', file=out, flush=True)
+    if not pending:
+        return pending
+    watch = supervisor.plant_watch
+    watch.poll()
     left = []
     for drill in pending:
-        if drill.layer in monitor.maps:     # the layer ended before its middle was reached
-            print(f'pbf demo: drill missed: layer {drill.layer} was mapped before its middle',
+        start = watch.started.get(drill.layer)
+        sending = watch.publish_s.get(drill.layer - 1)
+        if drill.layer in watch.publish_s:      # the layer was sent before its middle was seen
+            print(f'pbf demo: drill missed: layer {drill.layer} was sent before its middle',
                   file=out, flush=True)
             continue
-        start = monitor.job_times.get(drill.layer)
-        period = scan_time(monitor, drill.layer)
-        if start is None or period is None or now < start + period / 2:
+        if start is None or sending is None or now < start + sending / 2:
             left.append(drill)
             continue
         drill.t_fault = time.monotonic()
