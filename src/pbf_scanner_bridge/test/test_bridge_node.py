@@ -293,12 +293,17 @@ def test_first_job_goes_out_after_the_wait_times_out(ros, tmp_path):
     assert log.find('warning', 'only 1 of 5 job subscribers')
 
 
-def _restart(ros: Ros, bridge: ScannerBridge, job_dir: Path, **params):
-    """Destroy ``bridge`` (as a kill would end it) and start another on the same job_dir."""
+def _restart(ros: Ros, bridge: ScannerBridge, job_dir: Path, table=None, **params):
+    """Destroy ``bridge`` (as a kill would end it) and start another on the same job_dir.
+
+    ``table`` is published in between: the latched table the new node gets first.
+    """
     ros.executor.remove_node(bridge)
     ros.nodes.remove(bridge)
     bridge.destroy_node()
     ros.jobs.clear()
+    if table is not None:
+        ros.table_pub.publish(table)
     return start_bridge(ros, job_dir, **params)
 
 
@@ -338,8 +343,7 @@ def test_a_restarted_bridge_resumes_and_writes_no_job_twice(ros, tmp_path):
     assert (tmp_path / 'scan_3.xml').stat().st_ino == stat3.st_ino
     # A job file with other bytes than the resumed node computes is kept, and the node stops.
     (tmp_path / 'bridge_state.json').write_bytes(state)
-    bridge, log = _restart(ros, bridge, tmp_path)
-    ros.table_pub.publish(table_msg(bridge, 3, np.full(n, 300.0)))
+    bridge, log = _restart(ros, bridge, tmp_path, table=table_msg(bridge, 3, np.full(n, 300.0)))
     with pytest.raises(FatalError, match='layer 3: .*scan_3.xml exists with other content'):
         ros.spin_until(lambda: False, timeout=20.0)
     assert (tmp_path / 'scan_3.xml').stat().st_ino == stat3.st_ino
