@@ -20,8 +20,8 @@ voxelizer on ``machine``; SILC, the recorder and the demo's monitor on ``control
   that keep a layer's frames while a link is down;
 * the commands that put a process on its host (``ip netns exec`` and the hiding wrapper).
 
-With ``layout: one`` every process runs on this host and shares the run directory, as
-before; :class:`Hosts` then changes no command.
+With ``layout: one`` every process runs on this host and shares the run directory;
+:class:`Hosts` then changes no command.
 """
 
 from pathlib import Path
