@@ -13,7 +13,10 @@
   checks against the one-host demo: the uninterrupted one-host run of the same seed.
 """
 
+import fcntl
 import io
+import json
+import os
 from pathlib import Path
 import subprocess
 import sys
@@ -30,18 +33,37 @@ SPLIT_LOSS = 5.0
 
 @pytest.fixture(scope='session')
 def split_prism(tmp_path_factory) -> Path:
-    """Return the run directory of the prism demo across two hosts through faults."""
+    """Return the run directory of the prism demo across two hosts through faults.
+
+    Made once a test run: under pytest-xdist the workers share it (the first to ask makes it
+    under a lock in the run's common temporary folder, the others wait for it and read its
+    outcome), so the modules that check it may run on different workers.
+    """
     reason = netns.unavailable_reason()
     if reason:
         pytest.skip(f'split hosts: {reason}')
-    run_dir = tmp_path_factory.mktemp('split_prism') / 'run'
-    cmd = [sys.executable, '-m', 'pbf_tools.cli', 'demo', '--hosts', 'split', '--link-loss',
-           f'{SPLIT_LOSS:g}', '--restart', 'on-crash', '--out', str(run_dir)]
-    for node, layer in SPLIT_KILLS.items():
-        cmd += ['--kill', f'{node}@{layer}']
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=1800)
-    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
-    (run_dir / 'demo_stdout.txt').write_text(res.stdout)
+    if os.environ.get('PYTEST_XDIST_WORKER'):
+        home = tmp_path_factory.getbasetemp().parent / 'split_prism'
+        home.mkdir(exist_ok=True)
+    else:
+        home = tmp_path_factory.mktemp('split_prism')
+    run_dir = home / 'run'
+    outcome = home / 'outcome.json'
+    with open(home / '.lock', 'w') as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not outcome.is_file():
+            cmd = [sys.executable, '-m', 'pbf_tools.cli', 'demo', '--hosts', 'split',
+                   '--link-loss', f'{SPLIT_LOSS:g}', '--restart', 'on-crash', '--out',
+                   str(run_dir)]
+            for node, layer in SPLIT_KILLS.items():
+                cmd += ['--kill', f'{node}@{layer}']
+            res = subprocess.run(cmd, capture_output=True, text=True, timeout=1800)
+            outcome.write_text(json.dumps({'returncode': res.returncode,
+                                           'output': res.stdout[-3000:] + res.stderr[-3000:]}))
+            if res.returncode == 0:
+                (run_dir / 'demo_stdout.txt').write_text(res.stdout)
+        made = json.loads(outcome.read_text())
+    assert made['returncode'] == 0, made['output']
     return run_dir
 
 
