@@ -12,12 +12,13 @@ The lines (every region of the report: interior, edge, short-track, the paper's 
 * every region within 10 % of the reference at layer 13 and every layer after it;
 * edge, short-track and interior within 5 % on average over layers 15-29, the corner
   (4 voxels) within 10 %;
-* the edge RMS error falling over layers 10-12 and at layer 13 at its noise floor;
-* half ellipsoid: edge-average error over layers 15-99 at least 85 % below the open loop's,
-  and over layers 80-99 at most half the P-type law's.
+* the edge RMS error falling over layers 10-12 and at layer 13 at its noise floor.
+
+The half ellipsoid's lines are in ``test_model_law_ellipsoid.py`` (a module of its own, so
+that the test workers run the two sets of runs side by side).
 """
 
-import io
+import os
 from pathlib import Path
 
 import numpy as np
@@ -40,10 +41,9 @@ def plant_section(name: str) -> dict:
     return yaml.safe_load(path.read_text())['sim_plant']
 
 
-def run(tmp: Path, label: str, part: str = 'prism', **sections) -> dict:
-    """Run the loop of the demo's parameters with ``sections``; return its summary."""
-    config = RunConfig.from_mapping(sections, part=part, check=True)
-    return tune.run_offline(config, tmp / label, label, out=io.StringIO())
+def config(part: str = 'prism', **sections) -> RunConfig:
+    """Return the demo's parameters with ``sections``."""
+    return RunConfig.from_mapping(sections, part=part, check=True)
 
 
 def errors(summary: dict) -> dict:
@@ -69,12 +69,13 @@ CASES = {
 @pytest.fixture(scope='module')
 def prism_runs(tmp_path_factory):
     tmp = tmp_path_factory.mktemp('model_law')
-    out = {}
+    runs = []
     for label, case in CASES.items():
         plant_name, model, seed = (case + (0,))[:3]
-        out[label] = run(tmp, label, sim_plant={**plant_section(plant_name), 'seed': seed},
-                         silc={'law': 'model', **model})
-    return out
+        runs.append((label, tmp / label, config(
+            sim_plant={**plant_section(plant_name), 'seed': seed},
+            silc={'law': 'model', **model})))
+    return tune.run_all(runs, jobs=os.cpu_count() or 1)     # pbf tune's worker processes
 
 
 @pytest.mark.parametrize('label', list(CASES))
@@ -114,24 +115,3 @@ def test_edge_rms_error_falls_to_its_floor_by_layer_13(prism_runs, label):
     for l in range(10, 14):
         assert rms[l] < rms[l - 1] or rms[l] <= band, (l, rms, floor, band)
     assert rms[13] <= band
-
-
-@pytest.fixture(scope='module')
-def ellipsoid_runs(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp('model_law_ellipsoid')
-    model = run(tmp, 'model', 'half_ellipsoid', silc={'law': 'model'})
-    p_type = run(tmp, 'p', 'half_ellipsoid', silc={'law': 'p'})
-    open_loop = run(tmp, 'open', 'half_ellipsoid', run={'open_loop': True})
-    return model, p_type, open_loop
-
-
-def test_half_ellipsoid_model_law_beats_the_open_loop_and_the_p_type(ellipsoid_runs):
-    model, p_type, open_loop = ellipsoid_runs
-    ref = model['reference']
-
-    def edge_error(summary, first, last):
-        return np.mean([abs(row['y_edge'] - ref) for row in summary['layers']
-                        if first <= row['layer'] <= last and row.get('y_edge') is not None])
-    assert edge_error(model, 15, 99) <= 0.15 * edge_error(open_loop, 15, 99)
-    # where vertical learning fails (a new layer's edge no longer on the previous one's)
-    assert edge_error(model, 80, 99) <= 0.5 * edge_error(p_type, 80, 99)
