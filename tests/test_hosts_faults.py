@@ -106,6 +106,22 @@ def split_network():
 def test_split_network_carries_udp_drops_packets_and_hides_folders(split_network, tmp_path):
     net = split_network
     machine, controller = net.hosts['machine'], net.hosts['controller']
+    # Each end learns the other's address before the loss starts: the loss drops ARP too,
+    # and the burst's first packets would wait for a repeated ARP request (and overflow its
+    # queue) on the sender, before the rule counts them.
+    import time
+    deadline = time.monotonic() + 30.0
+    while time.monotonic() < deadline:
+        subprocess.run(['ip', 'netns', 'exec', machine.netns, sys.executable, '-c',
+                        'import socket\n'
+                        's = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)\n'
+                        f's.sendto(b"arp", ("{controller.address}", 47112))\n'],
+                       check=True, timeout=60)
+        neigh = subprocess.run(['ip', '-n', machine.netns, 'neigh', 'show', controller.address],
+                               capture_output=True, text=True, timeout=30).stdout
+        if 'lladdr' in neigh:
+            break
+    assert 'lladdr' in neigh, neigh
     net.set_loss(20)
     receiver = subprocess.Popen(
         ['ip', 'netns', 'exec', controller.netns, sys.executable, '-c',

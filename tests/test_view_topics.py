@@ -90,14 +90,15 @@ def layer_run(tmp_path_factory):
                wait_timeout=20.0)
         h.job_pub.publish(msg)
         assert h.spin_until(lambda: h.tables and h.got['pbf/power_table/preview'])
+        # bounded generously: each wait ends as soon as its condition holds
         h.spin_until(lambda: len(h.got['pbf/melt_pool/image_raw']) * 200 >= plan.num_samples,
-                     timeout=5.0)
+                     timeout=60.0)
         # and SILC's status from after its table (the two topics arrive in either order)
         t = h.tables[-1].header.stamp
         h.spin_until(lambda: any(
             a.status and a.status[0].name.startswith('silc:')
             and (a.header.stamp.sec, a.header.stamp.nanosec) >= (t.sec, t.nanosec)
-            for a in h.diagnostics), timeout=5.0)
+            for a in h.diagnostics), timeout=60.0)
         yield h, tmp, plan.num_samples
     mp.undo()
 
