@@ -362,7 +362,7 @@ def record(
     """
     import rclpy
     from rclpy.executors import ExternalShutdownException
-    from rclpy.experimental import EventsExecutor
+    from rclpy.executors import SingleThreadedExecutor
 
     from .contexts import private_context
 
@@ -383,11 +383,11 @@ def record(
             context = private_context(domain_id)
         node = rclpy.create_node(node_name, context=context, enable_rosout=False,
                                  start_parameter_services=False)
-        # The EventsExecutor takes a message for ~40 us of CPU, the single-threaded one for
-        # ~300 us (it rebuilds its wait set on every spin_once), a third of a demo's CPU at
-        # 2 kHz. Subscriptions are added only between spin_once calls, in this thread, never
-        # while it dispatches; a latched topic's history still arrives (tested).
-        executor = EventsExecutor(context=context)
+        # Not the EventsExecutor, though it takes a message for ~40 us of CPU against the
+        # single-threaded executor's ~300 us: the recorder adds subscriptions while it runs,
+        # and with the EventsExecutor a subscription whose publisher had already sent frames
+        # lost them (417 of 2,000 in the bag round trip, under load; they stayed unread).
+        executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
         thread.start()
 
