@@ -1,7 +1,7 @@
 # PBF layer-to-layer spatial control: the commands users run.
 #   make demo    the closed loop on the simulated plant (prism, 30 layers, control from 10)
 #   make test    setup when needed, then every test (unit, node, lint); prints its time
-#   make test-fast  the unit tests alone (no ROS process, no multi-layer run), in under a minute
+#   make test-fast  the unit tests alone (no ROS process, no multi-layer run)
 #   make setup   ros2_ws/.venv + colcon build of src/ into ros2_ws/install
 #   make bench   the benchmarks (JSON lines with their in-command baselines)
 #   make lint    flake8 (ament configuration), pep257, package.xml checks

@@ -604,7 +604,7 @@ class Drill:
         ``kill`` (SIGKILL of a node) or ``link_down`` (the hosts' link, split runs).
     layer : int
         The layer (>= 1; its middle: :func:`run_drills`; a layer sent before its middle
-        was seen is a missed drill, ``done`` False).
+        was seen moves the drill to the next layer; ``done`` False if none was left).
     node : str
         The node to kill.
     seconds : float
@@ -893,8 +893,9 @@ def run_drills(supervisor: 'Supervisor', pending: List[Drill], out) -> List[Dril
 
     A drill of layer L is made when the plant has been sending the frames of layer L for half
     the time it took to send layer L - 1 (:class:`PlantWatch`: the plant simulates a layer,
-    then sends its frames). ``faults.json`` keeps the time of each fault; the tests check
-    against the bag that frames of its layer were received both before and after it.
+    then sends its frames); a layer sent before its middle was seen (a busy machine) moves the
+    drill to the next layer. ``faults.json`` keeps the layer and time of each fault; the tests
+    check against the bag that frames of its layer were received both before and after it.
     """
     now = time.monotonic()
     for drill in [d for d in supervisor.drills if d.kind == 'link_down' and d.done
@@ -912,8 +913,10 @@ def run_drills(supervisor: 'Supervisor', pending: List[Drill], out) -> List[Dril
         start = watch.started.get(drill.layer)
         sending = watch.publish_s.get(drill.layer - 1)
         if drill.layer in watch.publish_s:      # the layer was sent before its middle was seen
-            print(f'pbf demo: drill missed: layer {drill.layer} was sent before its middle',
-                  file=out, flush=True)
+            print(f'pbf demo: drill moved: layer {drill.layer} was sent before its middle was '
+                  f'seen; the drill is made in layer {drill.layer + 1}', file=out, flush=True)
+            drill.layer += 1
+            left.append(drill)
             continue
         if start is None or sending is None or now < start + sending / 2:
             left.append(drill)
