@@ -1,17 +1,19 @@
-"""``pbf tune``: the demo's closed loop in one process, for a list of learning gains.
+"""``pbf tune``: the demo's closed loop in one process, for a list of laws and gains.
 
-For each gain it runs :func:`pbf_core.loop.run_loop` with the configuration ``pbf demo``
-would use (:func:`pbf_tools.demo.build_params`: the same defaults, part defaults,
-``--params`` file and options, turned into each node's configuration by the node's own
-functions), writes a run directory that ``pbf report`` reads (``params.yaml``, ``jobs/``,
-``layers/``, ``summary.json``), and prints, per gain, the paper's measures of its two
-experiments: each region's error at layer ``control_start + 10`` ("by layer 20"), the layer
-from which each region stays within 10 %, the RMS and the mean absolute value of the edge
-error from that layer on against an open-loop run of the same part, and the final edge and
-interior powers. The open-loop run is made once, first.
+For each run (the P-type law for each gain, the model law with ``--law model``, and the
+open loop) it runs :func:`pbf_core.loop.run_loop` with the configuration ``pbf demo`` would
+use (:func:`pbf_tools.demo.build_params`: the same defaults, part defaults, ``--params``
+file and options, turned into each node's configuration by the node's own functions),
+writes a run directory that ``pbf report`` reads (``params.yaml``, ``jobs/``, ``layers/``,
+``summary.json``), and prints, per run, the paper's measures of its two experiments: each
+region's error at layer ``control_start + 10`` ("by layer 20"), the layer from which each
+region stays within 10 %, the RMS and the mean absolute value of the edge error from that
+layer on against the open loop, and the final edge and interior powers. The runs are
+independent and go to worker processes (:func:`run_all`, ``--jobs``); the open loop's
+summary is then made against the first closed run's reference.
 
 It is the demo without ROS: the maps and tables are the demo's (a test compares them), in
-the plant's time (the default prism: ~12 s a run against 25-39 s for ``pbf demo``).
+the plant's compiled time (the prism's 30 layers: ~5 s of CPU a run).
 """
 
 import argparse
